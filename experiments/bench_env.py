@@ -1,0 +1,89 @@
+"""Environment throughput: N copies stepped with random actions under one jitted `lax.scan`.
+
+Scene (the issue's benchmark): a 10 m x 10 m walled arena, P random-walk pedestrians (r 0.25 m),
+S static discs (r 0.4 m, placed once from the seed), lidar range 3.5 m with B beams, auto-reset on a
+collision or after 100 actions. Compile time is excluded from the rate and printed separately.
+
+    python -m experiments.bench_env --num-envs 4096 --beams 360 --pedestrians 6 --static 4
+
+The last line is `env_steps_per_s=<float>`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+
+def bench_spec(pedestrians: int, static: int, seed: int = 0):
+    """The benchmark scenario as a ScenarioSpec (static discs kept 1 m apart, off the walls)."""
+    from otd3_jax.env.scenarios import ScenarioSpec
+
+    rng = np.random.default_rng(seed)
+    discs: list[tuple[float, float, float]] = []
+    while len(discs) < static:
+        x, y = rng.uniform(1.2, 8.8, 2)
+        if all(np.hypot(x - d[0], y - d[1]) > 1.8 for d in discs):
+            discs.append((float(x), float(y), 0.4))
+    return ScenarioSpec("bench", arena=(10.0, 10.0), discs=tuple(discs), num_peds=pedestrians)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--num-envs", type=int, default=4096)
+    ap.add_argument("--beams", type=int, default=360)
+    ap.add_argument("--pedestrians", type=int, default=6)
+    ap.add_argument("--static", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=100, help="env steps per copy in the timed run")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs; the best is reported")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    for name in ("num_envs", "beams", "steps", "repeats"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
+    if args.pedestrians < 0 or args.static < 0:
+        ap.error("--pedestrians and --static must be >= 0")
+
+    import jax
+    import jax.numpy as jnp
+
+    from otd3_jax import env as E
+
+    spec = bench_spec(args.pedestrians, args.static, args.seed)
+    env = E.make(spec, share_with=(), num_beams=args.beams, obs_bins=0, max_episode_steps=100)
+    n = args.num_envs
+
+    def rollout(state, key):
+        def body(s, k):
+            a = jax.random.uniform(k, (n, env.action_size), minval=-1.0, maxval=1.0)
+            s = jax.vmap(env.step)(s, a)
+            return s, s.metrics["episodes"].sum()
+        state, eps = jax.lax.scan(body, state, jax.random.split(key, args.steps))
+        return state, eps.sum()
+
+    rollout = jax.jit(rollout, donate_argnums=0)
+    reset = jax.jit(jax.vmap(env.reset))
+    key = jax.random.PRNGKey(args.seed)
+    t0 = time.perf_counter()
+    state = reset(jax.random.split(key, n))
+    state, eps = rollout(state, jax.random.fold_in(key, 1))
+    jax.block_until_ready(state)
+    print(f"compile_and_first_run_s={time.perf_counter() - t0:.2f}")
+    best = 0.0
+    for r in range(args.repeats):
+        t0 = time.perf_counter()
+        state, eps = rollout(state, jax.random.fold_in(key, 2 + r))
+        jax.block_until_ready(state)
+        dt = time.perf_counter() - t0
+        best = max(best, n * args.steps / dt)
+        print(f"run {r}: {n * args.steps / dt:,.0f} env steps/s ({int(eps)} episode ends)")
+    print(f"devices={jax.devices()} cores={os.cpu_count()} num_envs={n} beams={args.beams} "
+          f"pedestrians={args.pedestrians} static={args.static}")
+    print(f"env_steps_per_s={best:.1f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,224 @@
+"""The navigation environment as a brax `Env`: reset, step, auto-reset (SPEC D1–D10).
+
+One env object holds no state, only static parameters and default data; everything that changes
+lives in `brax.envs.base.State`. Vectorise with `jax.vmap(env.step)`.
+
+- `state.pipeline_state`: `EnvState` (pose, twist, goal, scene, pedestrians, scenario, key, ...).
+- `state.obs`: (observation_size,) float32, layout in `otd3_jax.env.observation`.
+- `state.reward`, `state.done`: () float32; `done` is 1 at any episode end.
+- `state.info["truncation"]`: 1 on a time-out (bootstrap through it; not terminal).
+- `state.info["last_obs"]`: the observation *before* the auto-reset (the true next observation of
+  the transition); equal to `state.obs` when the episode did not end. On a collision its lidar part
+  is the previous step's scan (the transition is terminal, so it never feeds a bootstrap).
+- `state.info["overridden"]`: 1 when the safety filter replaced the action by zero velocity.
+- `state.info["d0"]`, `state.info["start"]`: the episode's initial goal distance and position.
+- `state.metrics`: per-step counts `goals`, `static_collisions`, `ped_collisions`, `timeouts`,
+  `overrides`, `episodes` (each 0 or 1 for one copy).
+
+Episode semantics (D3): an episode is one goal attempt. It ends on arrival (terminal, +2500), on a
+collision (terminal, -2500) or at the time limit (truncation). After arrival or time-out the robot
+keeps its pose and gets the next goal from where it is; after a collision it respawns at a random
+free pose (with a freshly drawn scene when the scenario is randomised, and new pedestrians).
+Every copy draws from its own key: no cached first state is ever replayed.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from otd3_jax.env import fastrand
+from brax.envs.base import Env, State
+
+from otd3_jax.env import kinematics, lidar, observation, pedestrians
+from otd3_jax.env.reward import reward as compute_reward
+from otd3_jax.env.scenarios import ScenarioSpec, sample_scene, to_data
+from otd3_jax.env.scene import (inside_bounds, ped_clearance, ped_clearance_xy, pick_best, static_clearance,
+                                static_clearance_xy)
+from otd3_jax.env.types import EnvParams, EnvState, RewardCoefs, ScenarioData, Scene
+
+METRIC_KEYS = ("goals", "static_collisions", "ped_collisions", "timeouts", "overrides", "episodes")
+
+
+def sample_goal(key: jax.Array, scene: Scene, position: jax.Array, params: EnvParams) -> jax.Array:
+    """A goal (2,) in free space (clearance `goal_clearance`), goal_min_dist..goal_max_dist away.
+
+    Candidates are drawn in an annulus around the robot; the first valid one wins. When none of
+    `spawn_tries` is valid (rare, cramped layouts) the in-arena candidate with most clearance is used.
+    """
+    n = params.spawn_tries
+    u = fastrand.uniform(key, (2, n))
+    r = jnp.sqrt(params.goal_min_dist**2 + u[0] * (params.goal_max_dist**2 - params.goal_min_dist**2))
+    a = (2.0 * u[1] - 1.0) * jnp.pi
+    x, y = position[0] + r * jnp.cos(a), position[1] + r * jnp.sin(a)
+    clear = static_clearance_xy(scene, x, y)
+    inside = inside_bounds(scene, jnp.stack([x, y], -1), params.goal_clearance)
+    ok = inside & (clear >= params.goal_clearance)
+    score = jnp.where(ok, 1e3 - jnp.arange(n), jnp.where(inside, clear, -1e3))
+    return jnp.stack(pick_best(score, x, y))
+
+
+def sample_pose(key: jax.Array, scene: Scene, peds, params: EnvParams) -> jax.Array:
+    """A free robot pose (3,): clearance robot_radius + 0.3 m to static geometry and pedestrians."""
+    need = params.robot_radius + 0.3
+    lo, hi = scene.bounds[:2] + need, scene.bounds[2:] - need
+    n = params.spawn_tries
+    u = fastrand.uniform(key, (3, n))
+    x, y = lo[0] + u[0] * (hi[0] - lo[0]), lo[1] + u[1] * (hi[1] - lo[1])
+    clear = jnp.minimum(static_clearance_xy(scene, x, y), ped_clearance_xy(peds, x, y, params.ped_radius))
+    score = jnp.where(clear >= need, 1e3 - jnp.arange(n), clear)
+    return jnp.stack(pick_best(score, x, y, (2.0 * u[2] - 1.0) * jnp.pi))
+
+
+class NavEnv(Env):
+    """Omnidirectional robot with a 360° lidar among pedestrians (SPEC §1–§3).
+
+    Observation: (observation_size,) float32, see `otd3_jax.env.observation` for the layout.
+    Action: (3,) in [-1, 1] for `omni` (vx, vy, omega scaled by v_max, v_max, omega_max) or (2,)
+    for `unicycle` (forward speed, omega).
+    """
+
+    def __init__(self, params: EnvParams, spec: ScenarioSpec, coefs: RewardCoefs | None = None):
+        self.params = params
+        self.spec = spec
+        self.scenario = to_data(spec, params)
+        self.coefs = RewardCoefs() if coefs is None else coefs
+        self.layout = observation.ObsLayout(params.lidar_obs_size)
+
+    # ------------------------------------------------------------------ brax Env interface
+    @property
+    def observation_size(self) -> int:
+        return self.layout.size
+
+    @property
+    def action_size(self) -> int:
+        return self.params.action_size
+
+    @property
+    def backend(self) -> str:
+        return "otd3_jax"
+
+    def reset(self, rng: jax.Array) -> State:
+        """A fresh state: scene, pose, pedestrians, goal drawn from `rng`."""
+        return self.reset_with(rng, self.scenario, self.coefs)
+
+    def reset_with(self, rng: jax.Array, scenario: ScenarioData, coefs: RewardCoefs | None = None) -> State:
+        """`reset` for given scenario data (curriculum, evaluation) without recompiling."""
+        coefs = self.coefs if coefs is None else coefs
+        es = self._respawn(rng, scenario, coefs)
+        obs = self._observe(es)
+        zero = jnp.zeros((), jnp.float32)
+        info = dict(truncation=zero, last_obs=obs, overridden=zero, d0=es.d0, start=es.start)
+        return State(pipeline_state=es, obs=obs, reward=zero, done=zero,
+                     metrics={k: zero for k in METRIC_KEYS}, info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One control period `dt` (D2): safety filter, substeps with collision checks, reward, auto-reset."""
+        p = self.params
+        es: EnvState = state.pipeline_state
+        key, k_ped, k_wp, k_noise, k_goal, k_respawn = jax.random.split(es.key, 6)
+
+        # EXECUTE: the twist the wheels can really give (D1).
+        body, wheels = kinematics.execute(action, p)
+        overridden = jnp.zeros((), bool)
+        if p.safety_filter:
+            overridden = ~self.is_safe(es, body)
+            body = jnp.where(overridden, 0.0, body)
+            wheels = jnp.where(overridden, 0.0, wheels)
+
+        # SUBSTEPS: robot and pedestrians move; collisions checked at every substep (D2).
+        sub_dt = p.dt / p.substeps
+        v_pref = pedestrians.preferred_velocity(es.peds, k_ped, es.scenario, p.dt)
+
+        def substep(carry, _):
+            pose, peds, hit_static, hit_ped, blocked = carry
+            moving = ~(hit_static | hit_ped)
+            new_pose = jnp.where(moving, kinematics.integrate(pose, body, sub_dt), pose)
+            new_peds, blk = pedestrians.move(peds, v_pref, es.scene, new_pose[:2], p.robot_radius, p.ped_radius,
+                                             sub_dt, p.ped_model)
+            hs = (static_clearance(es.scene, new_pose[:2]) < p.robot_radius) | ~inside_bounds(
+                es.scene, new_pose[:2], p.robot_radius)
+            hp = ped_clearance(new_peds, new_pose[:2], p.ped_radius) < p.robot_radius
+            return (new_pose, new_peds, hit_static | (moving & hs), hit_ped | (moving & hp & ~hs), blocked | blk), None
+
+        f = jnp.zeros((), bool)
+        (pose, peds, hit_static, hit_ped, blocked), _ = jax.lax.scan(
+            substep, (es.pose, es.peds, f, f, jnp.zeros(es.peds.mask.shape, bool)), None, length=p.substeps)
+        peds = pedestrians.renew_waypoints(peds, k_wp, es.scene, es.scenario, blocked, p.ped_radius)
+        collided = hit_static | hit_ped
+        twist = kinematics.body_to_world(body, pose[2])
+
+        # EPISODE END (D3): arrival depends on the pose only, so it is known before sensing.
+        arrived = (jnp.linalg.norm(es.goal - pose[:2]) < p.goal_radius) & ~collided
+        t = es.t + 1
+        timeout = (t >= p.episode_steps) & ~collided & ~arrived
+        done = collided | arrived | timeout
+        stepped = es.replace(pose=pose, twist=twist, wheel_speeds=wheels, t=t, collided=collided, peds=peds, key=key)
+
+        # AUTO-RESET (D3): new goal from here after arrival / time-out; respawn after a collision.
+        new_goal = sample_goal(k_goal, es.scene, pose[:2], p)
+        next_goal = stepped.replace(goal=new_goal, d0=jnp.linalg.norm(new_goal - pose[:2]), start=pose[:2],
+                                    t=jnp.zeros_like(t), collided=jnp.zeros((), bool))
+        respawn = self._respawn(k_respawn, es.scenario, es.coefs, scan=False).replace(key=key)
+        after = jax.tree.map(lambda a, b: jnp.where(collided, a, b), respawn, next_goal)
+        nxt = jax.tree.map(lambda a, b: jnp.where(done, a, b), after, stepped)
+
+        # SENSE AND REWARD (eq. 19, D4). One scan serves both the transition and the next state:
+        # unless the robot collided, both have the same pose, scene and pedestrians.
+        ranges = lidar.scan(nxt.scene, nxt.pose[:2], nxt.pose[2], p.num_beams, p.max_range, nxt.peds,
+                            p.ped_radius, p.lidar_noise_std, k_noise)
+        r, _ = compute_reward(pose, twist, jnp.min(ranges), es.goal, es.d0, collided, es.coefs,
+                              p.robot_radius, p.v_max, p.goal_radius)
+        nxt = nxt.replace(lidar=ranges)
+        last_obs = self._observe(stepped.replace(lidar=jnp.where(collided, es.lidar, ranges)))
+        obs = jnp.where(done, self._observe(nxt), last_obs)
+
+        fl = lambda x: x.astype(jnp.float32)  # noqa: E731
+        metrics = dict(goals=fl(arrived), static_collisions=fl(hit_static), ped_collisions=fl(hit_ped),
+                       timeouts=fl(timeout), overrides=fl(overridden), episodes=fl(done))
+        info = dict(truncation=fl(timeout), last_obs=last_obs, overridden=fl(overridden), d0=nxt.d0, start=nxt.start)
+        return State(pipeline_state=nxt, obs=obs, reward=r.astype(jnp.float32), done=fl(done),
+                     metrics=metrics, info=info)
+
+    # ------------------------------------------------------------------ helpers
+    def is_safe(self, es: EnvState, body: jax.Array) -> jax.Array:
+        """Safety filter (D6, Algorithm 1 lines 10-14): is the pose predicted after dt free? ()"""
+        p = self.params
+        pred = kinematics.integrate(es.pose, body, p.dt)[:2]
+        need = p.robot_radius + p.safety_margin
+        return (inside_bounds(es.scene, pred, need) & (static_clearance(es.scene, pred) >= need)
+                & (ped_clearance(es.peds, pred, p.ped_radius) >= need))
+
+    def _respawn(self, key: jax.Array, scenario: ScenarioData, coefs: RewardCoefs, scan: bool = True) -> EnvState:
+        """A fresh EnvState: scene, pedestrians, free pose, goal; lidar scanned when `scan`."""
+        p = self.params
+        k_scene, k_peds, k_pose, k_goal, k_noise, key = jax.random.split(key, 6)
+        scene = sample_scene(k_scene, scenario, p.randomize_layouts)
+        peds = pedestrians.init(k_peds, scene, scenario, p.max_peds, p.ped_radius)
+        pose = sample_pose(k_pose, scene, peds, p)
+        goal = sample_goal(k_goal, scene, pose[:2], p)
+        if scan:
+            ranges = lidar.scan(scene, pose[:2], pose[2], p.num_beams, p.max_range, peds, p.ped_radius,
+                                p.lidar_noise_std, k_noise)
+        else:
+            ranges = jnp.full((p.num_beams,), p.max_range, jnp.float32)
+        z3 = jnp.zeros(3, jnp.float32)
+        return EnvState(pose=pose, twist=z3, wheel_speeds=z3, goal=goal, d0=jnp.linalg.norm(goal - pose[:2]),
+                        start=pose[:2], t=jnp.zeros((), jnp.int32), collided=jnp.zeros((), bool), lidar=ranges,
+                        scene=scene, peds=peds, scenario=scenario, coefs=coefs, key=key)
+
+    def _observe(self, es: EnvState) -> jax.Array:
+        return observation.observe(es.pose, es.twist, es.wheel_speeds, es.collided, es.lidar, es.goal, self.params)
+
+    # ------------------------------------------------------------------ relabelling API (for HER)
+    def achieved_goal(self, obs: jax.Array) -> jax.Array:
+        """Position reached, (..., 2)."""
+        return observation.achieved_goal(obs)
+
+    def relabel(self, obs: jax.Array, goal: jax.Array) -> jax.Array:
+        """Observation (..., D) with the goal block recomputed for `goal` (..., 2)."""
+        return observation.relabel(obs, goal, self.params)
+
+    def relabel_reward(self, next_obs: jax.Array, goal: jax.Array, d0: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(reward, arrived) of a transition ending in `next_obs` for a substitute goal (D4, D7)."""
+        return observation.relabel_reward(next_obs, goal, d0, self.params, self.coefs)

@@ -1,0 +1,154 @@
+"""The 360° lidar: exact ray–segment and ray–circle intersection (SPEC D8).
+
+Beam i points at `heading + 2*pi*i/num_beams`, counter-clockwise, with no duplicated endpoint.
+
+Why it is written this way (this function is most of the environment's cost): geometry is moved
+into the robot frame once per scan (a handful of scalars per object), so every beam direction is a
+compile-time constant (cos a_i, sin a_i) and no trigonometry runs per beam. Objects are visited by a
+Python loop that is unrolled at trace time: each object contributes a few multiply-adds and one
+`minimum` to a running (num_beams,) array, and XLA fuses the whole chain into a single elementwise
+loop over (copies, beams) — no (copies, beams, objects) intermediate is ever written to memory.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from otd3_jax.env import fastrand
+import numpy as np
+
+from otd3_jax.env.types import Pedestrians, Scene
+
+
+GROUP = 8
+
+
+def beam_angles(num_beams: int) -> np.ndarray:
+    """Beam angles in the robot frame, 2*pi*i/num_beams. Shape (num_beams,)."""
+    return 2.0 * np.pi * np.arange(num_beams) / num_beams
+
+
+def _ray_circles(ranges, cos_a, sin_a, to_robot, centers, radii, mask):
+    """Fold ray-circle hits of world circles (n, 2), radii (n,) into ranges (B,)."""
+    for j in range(centers.shape[0]):
+        cx, cy = to_robot(centers[j, 0], centers[j, 1])
+        r = radii[j]
+        k = cx * cx + cy * cy - r * r  # > 0 when the sensor is outside the circle.
+        b = cx * cos_a + cy * sin_a  # Projection of the centre on the beam.
+        disc = b * b - k
+        t = b - jnp.sqrt(jnp.maximum(disc, 0.0))
+        hit = (disc >= 0.0) & (b > 0.0)
+        t = jnp.where(k <= 0.0, 0.0, jnp.where(hit, t, jnp.inf))  # Inside a disc: range 0.
+        ranges = _fold(ranges, jnp.where(mask[j], t, jnp.inf), j)
+    return ranges
+
+
+def _fold(ranges, t, j):
+    """ranges = min(ranges, t), cutting XLA's fusion every GROUP objects.
+
+    XLA's CPU fusion pass stops fusing a long min-chain of sqrt/div expressions at some size and
+    then materialises one (copies, beams) array per object; a barrier every few objects keeps
+    each group in one vectorised loop (measured ~5x faster at 30 objects).
+    """
+    ranges = jnp.minimum(ranges, t)
+    return jax.lax.optimization_barrier(ranges) if (j + 1) % GROUP == 0 else ranges
+
+
+def _ray_segments(ranges, cos_a, sin_a, to_robot, segs, mask):
+    """Fold ray-segment hits of world segments (n, 4) into ranges (B,)."""
+    for j in range(segs.shape[0]):
+        qx, qy = to_robot(segs[j, 0], segs[j, 1])
+        bx, by = to_robot(segs[j, 2], segs[j, 3])
+        ex, ey = bx - qx, by - qy
+        tn = qx * ey - qy * ex
+        # Solve t*d = q + u*e for the ray d = (cos a, sin a): t = tn/denom, u = un/denom. The hit
+        # test is division-free (0 <= u <= 1, t >= 0 with signs folded in) so that the single
+        # division has one use; a shared reciprocal makes XLA materialise a (copies, beams) array
+        # per segment (measured 5x slower).
+        denom = cos_a * ey - sin_a * ex
+        un = qx * sin_a - qy * cos_a
+        sgn = jnp.where(denom < 0.0, -1.0, 1.0)
+        ad, su, st = denom * sgn, un * sgn, tn * sgn
+        hit = (ad > 0.0) & (su >= 0.0) & (su <= ad) & (st >= 0.0)
+        t = tn / jnp.where(hit, denom, 1.0)
+        ranges = _fold(ranges, jnp.where(hit & mask[j], t, jnp.inf), j)
+    return ranges
+
+
+def scan(
+    scene: Scene,
+    position: jax.Array,
+    heading: jax.Array,
+    num_beams: int,
+    max_range: float,
+    peds: Pedestrians | None = None,
+    ped_radius: float = 0.25,
+    noise_std: float = 0.0,
+    key: jax.Array | None = None,
+) -> jax.Array:
+    """Distances from `position` to the first hit along each beam.
+
+    Args:
+      scene: static geometry (segments and discs).
+      position: (2,) sensor position.
+      heading: () sensor heading (rad); beam i is at heading + 2*pi*i/num_beams.
+      num_beams: number of beams (static).
+      max_range: range reported where nothing is hit (static).
+      peds: optional pedestrians, seen as discs of `ped_radius`.
+      noise_std: std of additive Gaussian noise on hits (needs `key`); results stay in [0, max_range].
+      key: PRNG key for the noise.
+    Returns:
+      (num_beams,) float32 distances in [0, max_range].
+    """
+    if num_beams < 1:
+        raise ValueError(f"num_beams={num_beams}: must be >= 1")
+    if not max_range > 0:
+        raise ValueError(f"max_range={max_range}: must be > 0")
+    # Materialise the geometry first: otherwise XLA may fuse whatever produced it (respawn sampling,
+    # pedestrian motion) into the per-beam loop and recompute it for every beam (measured 8x slower).
+    geom = (scene.segments, scene.segment_mask, scene.circles, scene.circle_mask, position, heading)
+    if peds is not None:
+        geom = geom + (peds.pos, peds.mask)
+    geom = jax.lax.optimization_barrier(geom)
+    seg, seg_mask, circles, circle_mask, position, heading = geom[:6]
+    ang = beam_angles(num_beams)
+    cos_a = jnp.asarray(np.cos(ang), jnp.float32)
+    sin_a = jnp.asarray(np.sin(ang), jnp.float32)
+    c, s = jnp.cos(heading), jnp.sin(heading)
+
+    px, py = position[0], position[1]
+
+    def to_robot(x, y):  # One world point -> robot frame (scalars).
+        dx, dy = x - px, y - py
+        return c * dx + s * dy, c * dy - s * dx
+
+    def beams():
+        ranges = jnp.full((num_beams,), jnp.inf, jnp.float32)
+        ranges = _ray_segments(ranges, cos_a, sin_a, to_robot, seg, seg_mask)
+        ranges = _ray_circles(ranges, cos_a, sin_a, to_robot, circles[:, :2], circles[:, 2], circle_mask)
+        if peds is not None and peds.pos.shape[0] > 0:
+            radii = jnp.full((peds.pos.shape[0],), ped_radius, jnp.float32)
+            ranges = _ray_circles(ranges, cos_a, sin_a, to_robot, geom[6], radii, geom[7])
+        return jnp.minimum(ranges, max_range)
+
+    # The beam loop runs as the body of a while loop that runs exactly once but whose trip count XLA
+    # cannot see: a computation boundary it cannot fuse across. Otherwise, with several consumers
+    # of the scan (min, pooling, state), XLA duplicates the min-chain into each and materialises one
+    # (copies, beams) array per object for them to share (measured 8x slower); neither an
+    # optimization_barrier nor a length-1 scan (inlined by XLA) prevented that.
+    once = jnp.isfinite(heading)  # Always true for a real scan, but only known at run time.
+    ranges = jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros_like(c[0]), beams()),
+                                (once, jnp.zeros((num_beams,), jnp.float32)))[1]
+    if noise_std > 0.0 and key is not None:
+        noisy = ranges + noise_std * fastrand.normal(key, ranges.shape)
+        ranges = jnp.where(ranges < max_range, jnp.clip(noisy, 0.0, max_range), ranges)
+    return ranges
+
+
+def pool_sectors(ranges: jax.Array, bins: int) -> jax.Array:
+    """Min-pool (..., num_beams) ranges into (..., bins) sectors; bins must divide num_beams."""
+    n = ranges.shape[-1]
+    if bins <= 0 or n % bins:
+        raise ValueError(f"bins={bins} must be a positive divisor of num_beams={n}")
+    return jnp.min(ranges.reshape(*ranges.shape[:-1], bins, n // bins), axis=-1)

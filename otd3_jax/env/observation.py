@@ -1,0 +1,127 @@
+"""The observation (paper eq. 19 + the goal, SPEC D8), its documented layout, and goal relabelling.
+
+Layout of the flat float32 vector (L = obs_bins, or num_beams when obs_bins = 0):
+
+| slice          | content                                              | scale            |
+|----------------|------------------------------------------------------|------------------|
+| [0:2]          | position x, y (world)                                | / POS_SCALE      |
+| [2:4]          | executed velocity vx, vy (world)                     | / v_max          |
+| [4]            | executed angular velocity omega                      | / omega_max      |
+| [5:7]          | cos(heading), sin(heading)                           | -                |
+| [7:10]         | wheel speeds theta_dot_1..3                          | / wheel limit    |
+| [10]           | collision flag                                       | 0 / 1            |
+| [11:11+L]      | lidar, min-pooled into L sectors                     | / max_range      |
+| [11+L:13+L]    | goal x, y (world)                                    | / POS_SCALE      |
+| [13+L]         | goal distance                                        | / POS_SCALE      |
+| [14+L:16+L]    | cos e, sin e: goal bearing in the robot frame        | -                |
+
+The goal block is last; `relabel` replaces it for a substitute goal and `relabel_reward` recomputes
+the reward from the observation alone (everything D4 needs is in it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from otd3_jax.env import kinematics, lidar
+from otd3_jax.env.reward import goal_bearing, reward
+from otd3_jax.env.types import EnvParams, RewardCoefs
+
+POS_SCALE = 10.0
+GOAL_SIZE = 5
+
+
+@dataclasses.dataclass(frozen=True)
+class ObsLayout:
+    """Index slices of the observation vector (see the module docstring)."""
+
+    lidar_size: int
+
+    position = slice(0, 2)
+    velocity = slice(2, 4)
+    omega = 4
+    heading = slice(5, 7)
+    wheels = slice(7, 10)
+    collision = 10
+
+    @property
+    def lidar(self) -> slice:
+        return slice(11, 11 + self.lidar_size)
+
+    @property
+    def goal_block(self) -> slice:
+        return slice(11 + self.lidar_size, 11 + self.lidar_size + GOAL_SIZE)
+
+    @property
+    def size(self) -> int:
+        return 11 + self.lidar_size + GOAL_SIZE
+
+
+def goal_features(pose: jax.Array, goal: jax.Array) -> jax.Array:
+    """The goal block (..., 5) for pose (..., 3) and goal (..., 2)."""
+    e = goal_bearing(pose, goal)
+    d = jnp.linalg.norm(goal - pose[..., :2], axis=-1)
+    return jnp.concatenate(
+        [goal / POS_SCALE, (d / POS_SCALE)[..., None], jnp.cos(e)[..., None], jnp.sin(e)[..., None]], -1
+    )
+
+
+def observe(pose, twist, wheels, collided, ranges, goal, params: EnvParams) -> jax.Array:
+    """Build the observation (layout above) from one copy's quantities.
+
+    Args:
+      pose: (3,); twist: (3,) world frame; wheels: (3,); collided: () bool;
+      ranges: (num_beams,) raw lidar; goal: (2,).
+    Returns:
+      (ObsLayout.size,) float32.
+    """
+    beams = lidar.pool_sectors(ranges, params.obs_bins) if params.obs_bins else ranges
+    return jnp.concatenate([
+        pose[:2] / POS_SCALE,
+        twist[:2] / params.v_max,
+        twist[2:3] / params.omega_max,
+        jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])]),
+        wheels / kinematics.wheel_limit(params),
+        collided.astype(jnp.float32)[None],
+        beams / params.max_range,
+        goal_features(pose, goal),
+    ]).astype(jnp.float32)
+
+
+def achieved_goal(obs: jax.Array) -> jax.Array:
+    """The position the robot reached, (..., 2) in metres: what a relabelled goal is made of."""
+    return obs[..., 0:2] * POS_SCALE
+
+
+def relabel(obs: jax.Array, goal: jax.Array, params: EnvParams) -> jax.Array:
+    """The observation (..., D) with its goal block recomputed for `goal` (..., 2)."""
+    lay = ObsLayout(params.lidar_obs_size)
+    pos = obs[..., 0:2] * POS_SCALE
+    heading = jnp.arctan2(obs[..., 6], obs[..., 5])
+    pose = jnp.concatenate([pos, heading[..., None]], -1)
+    return jnp.concatenate([obs[..., : lay.goal_block.start], goal_features(pose, goal)], -1)
+
+
+def relabel_reward(next_obs: jax.Array, goal: jax.Array, d0: jax.Array, params: EnvParams,
+                   coefs: RewardCoefs | None = None) -> tuple[jax.Array, jax.Array]:
+    """D4's reward and arrival flag of a transition ending in `next_obs`, for a substitute goal.
+
+    Args:
+      next_obs: (..., D) observation after the action (pre-reset).
+      goal: (..., 2) substitute goal; d0: (...) its distance from the episode's start.
+    Returns:
+      (reward (...), arrived (...) bool), identical to what the env computes for that goal.
+    """
+    coefs = RewardCoefs() if coefs is None else coefs
+    lay = ObsLayout(params.lidar_obs_size)
+    pos = next_obs[..., 0:2] * POS_SCALE
+    heading = jnp.arctan2(next_obs[..., 6], next_obs[..., 5])
+    pose = jnp.concatenate([pos, heading[..., None]], -1)
+    twist = jnp.concatenate([next_obs[..., 2:4] * params.v_max, next_obs[..., 4:5] * params.omega_max], -1)
+    lidar_min = jnp.min(next_obs[..., lay.lidar], axis=-1) * params.max_range
+    collided = next_obs[..., lay.collision] > 0.5
+    return reward(pose, twist, lidar_min, goal, d0, collided, coefs, params.robot_radius, params.v_max,
+                  params.goal_radius)

@@ -1,0 +1,125 @@
+"""Pedestrians (SPEC D9): discs that walk randomly (default) or by Helbing's social force.
+
+`random_walk`: each pedestrian walks towards its own random waypoint at its own preferred speed with
+a small heading noise, and draws a new waypoint on arrival, when its timer runs out, or when the next
+move would enter static geometry or leave the arena (it then stays put for that substep). It does not
+react to the robot or to other pedestrians, as in the paper.
+
+`social_force`: Helbing & Molnár (1995) — relaxation towards the preferred velocity plus exponential
+repulsion from other pedestrians, static geometry and the robot; the same waypoints and the same
+never-through-geometry rule.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from otd3_jax.env import fastrand
+
+from otd3_jax.env.scene import inside_bounds, pick_best, static_clearance, static_clearance_xy
+from otd3_jax.env.types import Pedestrians, Scene, ScenarioData
+
+WAYPOINT_REACHED = 0.3  # m
+# Social-force constants (Helbing & Molnár 1995, as used by common crowd simulators).
+SF_TAU = 0.5  # s, relaxation time.
+SF_A_PED, SF_B_PED = 2.0, 0.3  # m/s^2, m.
+SF_A_OBS, SF_B_OBS = 3.0, 0.2
+SF_A_ROBOT, SF_B_ROBOT = 3.0, 0.3
+
+
+def sample_free_points(key, scene: Scene, n: int, clearance: float, tries: int) -> tuple[jax.Array, jax.Array]:
+    """Up to n points (n, 2) uniformly in the arena with `clearance` to static geometry.
+
+    Rejection sampling with a fixed number of tries per point (static shapes); returns (points,
+    ok (n,) bool) where ok is False for a point that found no free spot (it then gets the first try).
+    """
+    lo, hi = scene.bounds[:2] + clearance, scene.bounds[2:] - clearance
+    u = fastrand.uniform(key, (2, n, tries))
+    x = lo[0] + u[0] * (hi[0] - lo[0])
+    y = lo[1] + u[1] * (hi[1] - lo[1])
+    free = (static_clearance_xy(scene, x, y) >= clearance).astype(jnp.float32)
+    px, py = pick_best(free, x, y)
+    return jnp.stack([px, py], -1), jnp.max(free, axis=-1) > 0.0
+
+
+def init(key: jax.Array, scene: Scene, scenario: ScenarioData, max_peds: int, ped_radius: float,
+         tries: int = 8) -> Pedestrians:
+    """Place `scenario.num_peds` pedestrians (max_peds rows, the rest masked) in free space."""
+    k_pos, k_wp, k_speed, k_timer = jax.random.split(key, 4)
+    pos, _ = sample_free_points(k_pos, scene, max_peds, ped_radius + 0.05, tries)
+    wp, _ = sample_free_points(k_wp, scene, max_peds, ped_radius + 0.05, tries)
+    speed = fastrand.uniform(k_speed, (max_peds,), minval=scenario.ped_speed[0], maxval=scenario.ped_speed[1])
+    timer = fastrand.uniform(k_timer, (max_peds,), minval=scenario.ped_waypoint_time[0],
+                               maxval=scenario.ped_waypoint_time[1])
+    return Pedestrians(pos=pos, vel=jnp.zeros_like(pos), waypoint=wp, pref_speed=speed, timer=timer,
+                       mask=jnp.arange(max_peds) < scenario.num_peds)
+
+
+def preferred_velocity(peds: Pedestrians, key: jax.Array, scenario: ScenarioData, dt: float) -> jax.Array:
+    """Velocity (P, 2) towards each waypoint at the preferred speed, heading noise drawn once per dt."""
+    to_wp = peds.waypoint - peds.pos
+    heading = jnp.arctan2(to_wp[:, 1], to_wp[:, 0])
+    heading = heading + scenario.ped_heading_noise * jnp.sqrt(dt) * fastrand.normal(key, heading.shape)
+    return peds.pref_speed[:, None] * jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1)
+
+
+def _static_repulsion(scene: Scene, p: jax.Array, ped_radius: float) -> jax.Array:
+    """Social force (2,) from static geometry on one pedestrian at p (2,): minus the potential's gradient."""
+    def potential(q):
+        d = static_clearance(scene, q) - ped_radius
+        return SF_A_OBS * SF_B_OBS * jnp.exp(-jnp.maximum(d, -0.5) / SF_B_OBS)
+    return -jax.grad(potential)(p)
+
+
+def move(peds: Pedestrians, v_pref: jax.Array, scene: Scene, robot_pos: jax.Array, robot_radius: float,
+         ped_radius: float, dt: float, model: str) -> tuple[Pedestrians, jax.Array]:
+    """Advance pedestrians by one physics substep `dt`.
+
+    Args:
+      peds: current pedestrians (max_peds rows).
+      v_pref: (max_peds, 2) preferred velocities for this action step.
+      robot_pos: (2,) robot position (only the social-force model reacts to it).
+    Returns:
+      (pedestrians after dt, blocked (max_peds,) bool: the move would have entered geometry or left
+      the arena, so the pedestrian stayed put).
+    """
+    if model == "random_walk":
+        vel = v_pref
+    else:  # social_force
+        diff = peds.pos[:, None, :] - peds.pos[None, :, :]  # (P, P, 2) from j to i.
+        dist = jnp.linalg.norm(diff + jnp.eye(peds.pos.shape[0])[..., None], axis=-1)
+        pair = peds.mask[:, None] & peds.mask[None, :] & ~jnp.eye(peds.pos.shape[0], dtype=bool)
+        mag = jnp.where(pair, SF_A_PED * jnp.exp((2 * ped_radius - dist) / SF_B_PED), 0.0)
+        f_ped = jnp.sum((mag / dist)[..., None] * diff, axis=1)
+        to_r = peds.pos - robot_pos
+        dr = jnp.maximum(jnp.linalg.norm(to_r, axis=-1), 1e-6)
+        f_rob = (SF_A_ROBOT * jnp.exp((ped_radius + robot_radius - dr) / SF_B_ROBOT) / dr)[:, None] * to_r
+        f_obs = jax.vmap(lambda p: _static_repulsion(scene, p, ped_radius))(peds.pos)
+        vel = peds.vel + dt * ((v_pref - peds.vel) / SF_TAU + f_ped + f_rob + f_obs)
+        speed = jnp.linalg.norm(vel, axis=-1, keepdims=True)
+        vmax = 1.3 * peds.pref_speed[:, None]
+        vel = vel * jnp.minimum(1.0, vmax / jnp.maximum(speed, 1e-6))
+    new_pos = peds.pos + vel * dt
+    free = static_clearance(scene, new_pos) >= ped_radius
+    ok = free & inside_bounds(scene, new_pos, ped_radius)
+    return peds.replace(
+        pos=jnp.where(ok[:, None], new_pos, peds.pos),
+        vel=jnp.where(ok[:, None], vel, 0.0),
+        timer=peds.timer - dt,
+    ), ~ok
+
+
+def renew_waypoints(peds: Pedestrians, key: jax.Array, scene: Scene, scenario: ScenarioData, blocked: jax.Array,
+                    ped_radius: float, tries: int = 8) -> Pedestrians:
+    """New waypoint and timer for pedestrians that arrived, ran out of time or were blocked."""
+    arrived = jnp.linalg.norm(peds.waypoint - peds.pos, axis=-1) < WAYPOINT_REACHED
+    renew = arrived | (peds.timer <= 0.0) | blocked
+    k_pts, k_t = jax.random.split(key)
+    new_wp, _ = sample_free_points(k_pts, scene, peds.pos.shape[0], ped_radius + 0.05, tries)
+    new_timer = fastrand.uniform(k_t, peds.timer.shape, minval=scenario.ped_waypoint_time[0],
+                                   maxval=scenario.ped_waypoint_time[1])
+    return peds.replace(
+        waypoint=jnp.where(renew[:, None], new_wp, peds.waypoint),
+        timer=jnp.where(renew, new_timer, peds.timer),
+    )

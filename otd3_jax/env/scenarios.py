@@ -1,0 +1,311 @@
+"""Scenario presets (SPEC §3) and user scenarios from YAML, as scene generators made of data (D10).
+
+A `ScenarioSpec` is plain Python (lists of geometry, pedestrian settings), validated eagerly so that
+bad input fails before anything compiles. `to_data` turns it into a `ScenarioData` pytree padded to
+the env's capacities; `sample_scene` draws one scene from it under jit (fixed layout, or disc and box
+centres redrawn at every respawn when `randomize`).
+
+YAML format (every key optional except `arena`):
+
+    arena: [8.0, 8.0]                  # width, height (m); walls are added around it
+    segments: [[x0, y0, x1, y1], ...]  # interior walls
+    discs: [[x, y, r], ...]
+    boxes: [[cx, cy, w, h], ...]       # axis-aligned
+    randomize: false                   # redraw disc/box centres at every respawn
+    pedestrians:
+      count: 4
+      model: random_walk               # or social_force
+      speed: [0.2, 0.6]                # preferred speed range (m/s)
+      waypoint_time: [4.0, 12.0]       # s before a new waypoint
+      heading_noise: 0.3               # rad / sqrt(s)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from otd3_jax.env import fastrand
+import numpy as np
+import yaml
+
+from otd3_jax.env.scene import arena_walls, box_segments, make_scene, pick_best
+from otd3_jax.env.types import PED_MODELS, EnvParams, ScenarioData, Scene
+
+Seq = tuple[tuple[float, ...], ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class ScenarioSpec:
+    """A scenario in plain Python: the input of `to_data`."""
+
+    name: str
+    arena: tuple[float, float] = (8.0, 8.0)
+    segments: Seq = ()
+    discs: Seq = ()
+    boxes: Seq = ()
+    randomize: bool = False
+    num_peds: int = 0
+    ped_model: str = "random_walk"
+    ped_speed: tuple[float, float] = (0.2, 0.6)
+    ped_waypoint_time: tuple[float, float] = (4.0, 12.0)
+    ped_heading_noise: float = 0.3
+
+    def __post_init__(self) -> None:
+        w, h = self.arena
+        if not (w > 0 and h > 0):
+            raise ValueError(f"scenario {self.name!r}: arena={self.arena!r} must have width, height > 0")
+        for i, d in enumerate(self.discs):
+            if len(d) != 3:
+                raise ValueError(f"scenario {self.name!r}: disc {i}={d!r}: expected [x, y, r]")
+            if not d[2] > 0:
+                raise ValueError(f"scenario {self.name!r}: disc {i} has radius {d[2]!r}: radius must be > 0")
+        for i, b in enumerate(self.boxes):
+            if len(b) != 4 or not (b[2] > 0 and b[3] > 0):
+                raise ValueError(f"scenario {self.name!r}: box {i}={b!r}: expected [cx, cy, w, h] with w, h > 0")
+        for i, s in enumerate(self.segments):
+            if len(s) != 4:
+                raise ValueError(f"scenario {self.name!r}: segment {i}={s!r}: expected [x0, y0, x1, y1]")
+        if self.num_peds < 0:
+            raise ValueError(f"scenario {self.name!r}: pedestrian count {self.num_peds} must be >= 0")
+        if self.ped_model not in PED_MODELS:
+            raise ValueError(f"scenario {self.name!r}: pedestrian model {self.ped_model!r}: must be one of {PED_MODELS}")
+        lo, hi = self.ped_speed
+        if not 0 <= lo <= hi:
+            raise ValueError(f"scenario {self.name!r}: pedestrian speed {self.ped_speed!r}: need 0 <= min <= max")
+        lo, hi = self.ped_waypoint_time
+        if not 0 < lo <= hi:
+            raise ValueError(f"scenario {self.name!r}: waypoint_time {self.ped_waypoint_time!r}: need 0 < min <= max")
+        if self.ped_heading_noise < 0:
+            raise ValueError(f"scenario {self.name!r}: heading_noise {self.ped_heading_noise} must be >= 0")
+
+    @property
+    def all_segments(self) -> list[tuple[float, float, float, float]]:
+        """Arena walls + interior walls + box edges (box edges last, so they can move)."""
+        segs = arena_walls(*self.arena) + [tuple(s) for s in self.segments]
+        for b in self.boxes:
+            segs += box_segments(*b)
+        return segs
+
+    def scene(self) -> Scene:
+        """The fixed layout as a Scene, exactly sized."""
+        return make_scene(circles=self.discs, segments=self.all_segments, bounds=(0.0, 0.0, *self.arena))
+
+
+# A fixed layout per preset, in an 8 m x 8 m arena.
+_CROWDED_DISCS = ((2.0, 2.0, 0.35), (6.0, 2.2, 0.3), (2.2, 6.0, 0.3), (5.8, 5.6, 0.35))
+_CROWDED_BOXES = ((4.0, 4.0, 0.8, 0.8), (4.0, 1.3, 1.2, 0.4))
+PRESETS: dict[str, ScenarioSpec] = {
+    "train-static": ScenarioSpec(
+        "train-static",
+        discs=((2.0, 2.0, 0.35), (6.0, 6.0, 0.35), (2.0, 6.0, 0.3)),
+        boxes=((5.5, 2.5, 1.0, 0.6), (4.0, 4.5, 0.6, 1.0), (2.5, 4.0, 0.8, 0.4)),
+        randomize=True,
+    ),
+    "train-dynamic2": ScenarioSpec("train-dynamic2", num_peds=2, randomize=True),
+    "train-crowded": ScenarioSpec(
+        "train-crowded", discs=_CROWDED_DISCS, boxes=_CROWDED_BOXES, num_peds=6, randomize=True
+    ),
+    "eval-1": ScenarioSpec(
+        "eval-1",
+        # Two interior walls with doorways make three rooms joined by 1.2 m gaps.
+        segments=((2.7, 0.0, 2.7, 3.0), (2.7, 4.2, 2.7, 8.0), (5.3, 0.0, 5.3, 4.8), (5.3, 6.0, 5.3, 8.0)),
+        discs=((1.3, 2.0, 0.3), (4.0, 6.5, 0.3), (4.0, 1.5, 0.3), (6.7, 4.0, 0.3)),
+        num_peds=2,
+    ),
+    "eval-2": ScenarioSpec("eval-2", discs=((2.7, 4.0, 0.35), (5.3, 4.0, 0.35)), num_peds=4),
+    "eval-3": ScenarioSpec("eval-3", discs=_CROWDED_DISCS, boxes=_CROWDED_BOXES, num_peds=6),
+}
+
+_YAML_KEYS = {"name", "arena", "segments", "discs", "boxes", "randomize", "pedestrians"}
+_PED_KEYS = {"count", "model", "speed", "waypoint_time", "heading_noise"}
+
+
+def _tuples(x: Any, what: str, path: str) -> Seq:
+    if x is None:
+        return ()
+    if not isinstance(x, list) or not all(isinstance(r, list) and all(isinstance(v, (int, float)) for v in r) for r in x):
+        raise ValueError(f"{path}: '{what}' must be a list of number lists, got {x!r}")
+    return tuple(tuple(float(v) for v in r) for r in x)
+
+
+def load_yaml(path: str) -> ScenarioSpec:
+    """Read a user scenario from YAML (format in the module docstring); ValueError if malformed."""
+    try:
+        with open(path) as f:
+            raw = yaml.safe_load(f)
+    except yaml.YAMLError as e:
+        raise ValueError(f"scenario file {path}: not valid YAML: {e}") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"scenario file {path}: expected a mapping at top level, got {type(raw).__name__}")
+    unknown = set(raw) - _YAML_KEYS
+    if unknown:
+        raise ValueError(f"scenario file {path}: unknown keys {sorted(unknown)}; allowed: {sorted(_YAML_KEYS)}")
+    arena = raw.get("arena")
+    if not (isinstance(arena, list) and len(arena) == 2 and all(isinstance(v, (int, float)) for v in arena)):
+        raise ValueError(f"scenario file {path}: 'arena' must be [width, height], got {arena!r}")
+    peds = raw.get("pedestrians") or {}
+    if not isinstance(peds, dict) or set(peds) - _PED_KEYS:
+        raise ValueError(f"scenario file {path}: 'pedestrians' must be a mapping with keys in {sorted(_PED_KEYS)}, got {peds!r}")
+    count = peds.get("count", 0)
+    if not isinstance(count, int):
+        raise ValueError(f"scenario file {path}: pedestrians.count={count!r} must be an integer")
+    pair = lambda k, d: tuple(float(v) for v in peds.get(k, d))  # noqa: E731
+    return ScenarioSpec(
+        name=str(raw.get("name", os.path.basename(path))),
+        arena=(float(arena[0]), float(arena[1])),
+        segments=_tuples(raw.get("segments"), "segments", path),
+        discs=_tuples(raw.get("discs"), "discs", path),
+        boxes=_tuples(raw.get("boxes"), "boxes", path),
+        randomize=bool(raw.get("randomize", False)),
+        num_peds=count,
+        ped_model=str(peds.get("model", "random_walk")),
+        ped_speed=pair("speed", (0.2, 0.6)),
+        ped_waypoint_time=pair("waypoint_time", (4.0, 12.0)),
+        ped_heading_noise=float(peds.get("heading_noise", 0.3)),
+    )
+
+
+def get_spec(name_or_path: str) -> ScenarioSpec:
+    """A preset by name, or a YAML file by path."""
+    if name_or_path in PRESETS:
+        return PRESETS[name_or_path]
+    if name_or_path.endswith((".yaml", ".yml")):
+        if not os.path.isfile(name_or_path):
+            raise ValueError(f"scenario file {name_or_path!r} does not exist")
+        return load_yaml(name_or_path)
+    raise ValueError(f"unknown scenario {name_or_path!r}: expected one of {sorted(PRESETS)} or a .yaml path")
+
+
+def capacities(specs: list[ScenarioSpec]) -> dict[str, int]:
+    """Padded sizes that fit every given scenario (so they share one compiled program)."""
+    max_walls = max(4 + len(s.segments) for s in specs)
+    max_boxes = max(len(s.boxes) for s in specs)
+    return dict(
+        max_segments=max_walls + 4 * max_boxes,
+        max_circles=max(max(1, len(s.discs)) for s in specs),
+        max_boxes=max_boxes,
+        max_peds=max(s.num_peds for s in specs),
+        randomize_layouts=any(s.randomize for s in specs),
+    )
+
+
+def check_feasible(spec: ScenarioSpec, params: EnvParams) -> None:
+    """Eager checks that goals, spawns and pedestrians can be placed; ValueError otherwise."""
+    if spec.num_peds > params.max_peds:
+        raise ValueError(f"scenario {spec.name!r}: {spec.num_peds} pedestrians exceed max_peds={params.max_peds}")
+    scene = spec.scene()
+    w, h = spec.arena
+    xs, ys = np.meshgrid(np.linspace(0, w, 41), np.linspace(0, h, 41))
+    pts = np.stack([xs.ravel(), ys.ravel()], -1)
+    from otd3_jax.env.scene import static_clearance  # Local: eager numpy-sized check.
+
+    clear = np.asarray(static_clearance(scene, jnp.asarray(pts, jnp.float32)))
+    free_goal = pts[clear >= max(params.goal_clearance, params.robot_radius)]
+    if len(free_goal) < 2:
+        raise ValueError(f"scenario {spec.name!r}: no free space for goals with clearance {params.goal_clearance} m")
+    dists = np.linalg.norm(free_goal[:, None] - free_goal[None], axis=-1)
+    if not np.any((dists >= params.goal_min_dist) & (dists <= params.goal_max_dist)):
+        raise ValueError(
+            f"scenario {spec.name!r}: goals cannot be placed {params.goal_min_dist}-{params.goal_max_dist} m apart in free space"
+        )
+    free_area = (clear >= params.ped_radius).mean() * w * h
+    ped_area = spec.num_peds * math.pi * (params.ped_radius + 0.1) ** 2
+    if ped_area > 0.3 * free_area:
+        raise ValueError(
+            f"scenario {spec.name!r}: {spec.num_peds} pedestrians do not fit ({ped_area:.2f} m^2 of discs in "
+            f"{free_area:.2f} m^2 free; at most 30% may be covered)"
+        )
+
+
+def to_data(spec: ScenarioSpec, params: EnvParams) -> ScenarioData:
+    """Pad a spec to the env's capacities."""
+    walls = arena_walls(*spec.arena) + [tuple(s) for s in spec.segments]
+    max_boxes = params.max_boxes
+    n_fixed = params.max_segments - 4 * max_boxes
+    if len(spec.boxes) > max_boxes:
+        raise ValueError(f"scenario {spec.name!r}: {len(spec.boxes)} boxes exceed max_boxes={max_boxes}")
+    if len(walls) > n_fixed:
+        raise ValueError(f"scenario {spec.name!r}: {len(walls)} walls do not fit max_segments={params.max_segments}")
+    if len(spec.discs) > params.max_circles:
+        raise ValueError(f"scenario {spec.name!r}: {len(spec.discs)} discs exceed max_circles={params.max_circles}")
+    w = np.zeros((n_fixed, 4), np.float32)
+    w[: len(walls)] = np.array(walls, np.float32).reshape(-1, 4)
+    d = np.zeros((params.max_circles, 3), np.float32)
+    d[:, 2] = 1.0
+    d[: len(spec.discs)] = np.array(spec.discs, np.float32).reshape(-1, 3)
+    b = np.zeros((max_boxes, 4), np.float32)
+    b[:, 2:] = 1.0
+    if spec.boxes:
+        b[: len(spec.boxes)] = np.array(spec.boxes, np.float32).reshape(-1, 4)
+    return ScenarioData(
+        walls=jnp.asarray(w),
+        wall_mask=jnp.arange(n_fixed) < len(walls),
+        discs=jnp.asarray(d),
+        disc_mask=jnp.arange(params.max_circles) < len(spec.discs),
+        boxes=jnp.asarray(b),
+        box_mask=jnp.arange(max_boxes) < len(spec.boxes),
+        bounds=jnp.asarray([0.0, 0.0, *spec.arena], jnp.float32),
+        randomize=jnp.asarray(spec.randomize),
+        num_peds=jnp.asarray(spec.num_peds, jnp.int32),
+        ped_speed=jnp.asarray(spec.ped_speed, jnp.float32),
+        ped_waypoint_time=jnp.asarray(spec.ped_waypoint_time, jnp.float32),
+        ped_heading_noise=jnp.asarray(spec.ped_heading_noise, jnp.float32),
+    )
+
+
+def _box_edges(boxes: jax.Array) -> jax.Array:
+    """(n, 4) boxes cx, cy, w, h -> (4n, 4) segments, in `box_segments` order."""
+    cx, cy, hw, hh = boxes[:, 0], boxes[:, 1], boxes[:, 2] / 2, boxes[:, 3] / 2
+    x0, x1, y0, y1 = cx - hw, cx + hw, cy - hh, cy + hh
+    segs = jnp.stack(
+        [jnp.stack([x0, y0, x1, y0], -1), jnp.stack([x1, y0, x1, y1], -1),
+         jnp.stack([x1, y1, x0, y1], -1), jnp.stack([x0, y1, x0, y0], -1)], 1)
+    return segs.reshape(-1, 4)
+
+
+def _randomize_centres(key, data: ScenarioData, tries: int = 8) -> tuple[jax.Array, jax.Array]:
+    """Redraw disc and box centres uniformly, each away from the ones already placed."""
+    lo, hi = data.bounds[:2], data.bounds[2:]
+    discs, boxes = data.discs, data.boxes
+    n_d, n_b = discs.shape[0], boxes.shape[0]
+    # Bounding radius of every object, discs first, then boxes.
+    rad = jnp.concatenate([discs[:, 2], 0.5 * jnp.linalg.norm(boxes[:, 2:], axis=-1)])
+    valid = jnp.concatenate([data.disc_mask, data.box_mask])
+    margin = rad + 0.5  # Leave a robot-sized passage between objects and to the walls.
+    u = fastrand.uniform(key, (2, n_d + n_b, tries))
+    cand_x = lo[0] + margin[:, None] + u[0] * (hi[0] - lo[0] - 2 * margin[:, None])
+    cand_y = lo[1] + margin[:, None] + u[1] * (hi[1] - lo[1] - 2 * margin[:, None])
+
+    placed = []
+    for i in range(n_d + n_b):  # Unrolled: a handful of objects, each against those before it.
+        cx, cy = cand_x[i], cand_y[i]  # (tries,)
+        ok = jnp.ones(cx.shape, bool)
+        for j, (px, py) in enumerate(placed):
+            gap = jnp.sqrt((cx - px) ** 2 + (cy - py) ** 2) - rad[j] - rad[i]
+            ok = ok & ((gap > 0.5) | ~valid[j])
+        placed.append(pick_best(ok, cx, cy))  # First candidate clear of all (the first one if none is).
+    xy = jnp.array(placed) if placed else jnp.zeros((0, 2))
+    return discs.at[:, :2].set(xy[:n_d]), boxes.at[:, :2].set(xy[n_d:])
+
+
+def sample_scene(key: jax.Array, data: ScenarioData, randomize_layouts: bool = True) -> Scene:
+    """One scene of the scenario: the fixed layout, or centres redrawn when `data.randomize`.
+
+    `randomize_layouts` (static) compiles the randomisation path at all; without it, `data.randomize`
+    is ignored and the fixed layout is returned.
+    """
+    discs, boxes = data.discs, data.boxes
+    if randomize_layouts:
+        r_discs, r_boxes = _randomize_centres(key, data)
+        discs = jnp.where(data.randomize, r_discs, discs)
+        boxes = jnp.where(data.randomize, r_boxes, boxes)
+    segments = jnp.concatenate([data.walls, _box_edges(boxes)])
+    seg_mask = jnp.concatenate([data.wall_mask, jnp.repeat(data.box_mask, 4)])
+    return Scene(segments=segments, segment_mask=seg_mask, circles=discs, circle_mask=data.disc_mask,
+                 bounds=data.bounds)

@@ -1,0 +1,167 @@
+"""Scenes as data (SPEC D10): segments and discs as padded arrays with masks, and distance queries."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from otd3_jax.env.types import Pedestrians, Scene
+
+FAR = 1e6  # Distance reported for masked-out geometry.
+
+
+def box_segments(cx: float, cy: float, w: float, h: float) -> list[tuple[float, float, float, float]]:
+    """The four edges of an axis-aligned box, as segments."""
+    x0, x1, y0, y1 = cx - w / 2, cx + w / 2, cy - h / 2, cy + h / 2
+    return [(x0, y0, x1, y0), (x1, y0, x1, y1), (x1, y1, x0, y1), (x0, y1, x0, y0)]
+
+
+def arena_walls(width: float, height: float) -> list[tuple[float, float, float, float]]:
+    """The four walls of a `width` x `height` arena with its lower-left corner at the origin."""
+    return box_segments(width / 2, height / 2, width, height)
+
+
+def make_scene(
+    circles: Sequence[Sequence[float]] = (),
+    segments: Sequence[Sequence[float]] = (),
+    boxes: Sequence[Sequence[float]] = (),
+    bounds: Sequence[float] | None = None,
+    max_circles: int | None = None,
+    max_segments: int | None = None,
+) -> Scene:
+    """Build static geometry from plain Python lists.
+
+    Args:
+      circles: [(x, y, r), ...] discs.
+      segments: [(x0, y0, x1, y1), ...] walls.
+      boxes: [(cx, cy, w, h), ...] axis-aligned boxes, stored as their four edges.
+      bounds: (xmin, ymin, xmax, ymax); default: the bounding box of all geometry.
+      max_circles, max_segments: padded capacities (default: exactly what is given, at least 1).
+    Returns:
+      A `Scene` with arrays (max_segments, 4), (max_circles, 3) and masks.
+    Raises:
+      ValueError: on a malformed entry, a non-positive radius or too little capacity.
+    """
+    circ = [tuple(float(v) for v in c) for c in circles]
+    for i, c in enumerate(circ):
+        if len(c) != 3:
+            raise ValueError(f"circle {i} = {c!r}: expected (x, y, r)")
+        if not c[2] > 0:
+            raise ValueError(f"circle {i} has radius {c[2]!r}: radius must be > 0")
+    segs = [tuple(float(v) for v in s) for s in segments]
+    for i, s in enumerate(segs):
+        if len(s) != 4:
+            raise ValueError(f"segment {i} = {s!r}: expected (x0, y0, x1, y1)")
+    for i, b in enumerate(boxes):
+        if len(b) != 4 or not (b[2] > 0 and b[3] > 0):
+            raise ValueError(f"box {i} = {tuple(b)!r}: expected (cx, cy, w, h) with w, h > 0")
+        segs += box_segments(*[float(v) for v in b])
+    if not all(np.isfinite(v) for item in circ + segs for v in item):
+        raise ValueError("scene geometry must be finite")
+    nc = max(1, len(circ)) if max_circles is None else max_circles
+    ns = max(1, len(segs)) if max_segments is None else max_segments
+    if len(circ) > nc:
+        raise ValueError(f"{len(circ)} circles do not fit max_circles={nc}")
+    if len(segs) > ns:
+        raise ValueError(f"{len(segs)} segments do not fit max_segments={ns}")
+    if bounds is None:
+        pts = [(c[0] - c[2], c[1] - c[2]) for c in circ] + [(c[0] + c[2], c[1] + c[2]) for c in circ]
+        pts += [(s[0], s[1]) for s in segs] + [(s[2], s[3]) for s in segs]
+        arr = np.array(pts or [(0.0, 0.0), (1.0, 1.0)])
+        bounds = (*arr.min(0), *arr.max(0))
+    bounds = tuple(float(b) for b in bounds)
+    if len(bounds) != 4 or not (bounds[2] > bounds[0] and bounds[3] > bounds[1]):
+        raise ValueError(f"bounds={bounds!r}: expected (xmin, ymin, xmax, ymax) with xmax > xmin, ymax > ymin")
+    c_arr = np.zeros((nc, 3), np.float32)
+    c_arr[:, 2] = 1.0
+    c_arr[: len(circ)] = np.array(circ, np.float32).reshape(-1, 3)
+    s_arr = np.zeros((ns, 4), np.float32)
+    s_arr[: len(segs)] = np.array(segs, np.float32).reshape(-1, 4)
+    return Scene(
+        segments=jnp.asarray(s_arr),
+        segment_mask=jnp.arange(ns) < len(segs),
+        circles=jnp.asarray(c_arr),
+        circle_mask=jnp.arange(nc) < len(circ),
+        bounds=jnp.asarray(bounds, jnp.float32),
+    )
+
+
+# The queries below loop over objects in Python (unrolled at trace time) instead of broadcasting
+# (points, objects, 2) arrays: each object contributes a few elementwise ops on arrays shaped like
+# the query points, which XLA fuses into one vectorised loop. Broadcasting with a minor axis of 2 or
+# 4 was measured ~40x slower on CPU.
+
+
+def point_segment_distance(px: jax.Array, py: jax.Array, seg: jax.Array) -> jax.Array:
+    """Distance from points (px, py) (any equal shapes) to one segment seg (4,)."""
+    ax, ay, bx, by = seg[0], seg[1], seg[2], seg[3]
+    ex, ey = bx - ax, by - ay
+    inv = 1.0 / jnp.maximum(ex * ex + ey * ey, 1e-12)
+    u = jnp.clip(((px - ax) * ex + (py - ay) * ey) * inv, 0.0, 1.0)
+    dx, dy = px - (ax + u * ex), py - (ay + u * ey)
+    return jnp.sqrt(dx * dx + dy * dy)
+
+
+def static_clearance(scene: Scene, p: jax.Array) -> jax.Array:
+    """Distance from points p (..., 2) to the nearest static surface (segments, disc rims). (...)
+
+    Negative inside a disc. Masked geometry counts as infinitely far.
+    """
+    return static_clearance_xy(scene, p[..., 0], p[..., 1])
+
+
+def static_clearance_xy(scene: Scene, px: jax.Array, py: jax.Array) -> jax.Array:
+    """`static_clearance` for coordinates given as two equal-shaped arrays (the fast layout)."""
+    best = jnp.full(px.shape, FAR, jnp.float32)
+    for j in range(scene.segments.shape[0]):
+        d = point_segment_distance(px, py, scene.segments[j])
+        best = jnp.minimum(best, jnp.where(scene.segment_mask[j], d, FAR))
+    for j in range(scene.circles.shape[0]):
+        cx, cy, r = scene.circles[j, 0], scene.circles[j, 1], scene.circles[j, 2]
+        d = jnp.sqrt((px - cx) ** 2 + (py - cy) ** 2) - r
+        best = jnp.minimum(best, jnp.where(scene.circle_mask[j], d, FAR))
+    return best
+
+
+def ped_clearance(peds: Pedestrians, p: jax.Array, ped_radius: float) -> jax.Array:
+    """Distance from points p (..., 2) to the nearest pedestrian's rim. (...)"""
+    return ped_clearance_xy(peds, p[..., 0], p[..., 1], ped_radius)
+
+
+def ped_clearance_xy(peds: Pedestrians, px: jax.Array, py: jax.Array, ped_radius: float) -> jax.Array:
+    """`ped_clearance` for coordinates given as two equal-shaped arrays."""
+    best = jnp.full(px.shape, FAR, jnp.float32)
+    for j in range(peds.pos.shape[0]):
+        d = jnp.sqrt((px - peds.pos[j, 0]) ** 2 + (py - peds.pos[j, 1]) ** 2) - ped_radius
+        best = jnp.minimum(best, jnp.where(peds.mask[j], d, FAR))
+    return best
+
+
+def pick_best(score: jax.Array, *values: jax.Array) -> tuple[jax.Array, ...]:
+    """For score (..., T) and values each (..., T): values[..., argmax(score)] (first maximum wins).
+
+    Written as an unrolled first-hit scan over T instead of argmax + index: under vmap, argmax is a
+    variadic reduce and indexing a gather, both scalar loops on XLA's CPU backend (measured ~4x the
+    cost of the rejection test they serve); this form is elementwise and vectorises. Candidates are
+    kept as separate x and y arrays for the same reason: a minor axis of 2 was measured up to 5x
+    slower, depending erratically on T.
+    """
+    score = score.astype(jnp.float32)
+    top = jnp.max(score, axis=-1)
+    found = jnp.zeros(top.shape, bool)
+    outs = [jnp.zeros(top.shape, v.dtype) for v in values]
+    for t in range(score.shape[-1]):
+        take = (score[..., t] >= top) & ~found
+        found = found | take
+        outs = [jnp.where(take, v[..., t], o) for v, o in zip(values, outs)]
+    return tuple(outs)
+
+
+def inside_bounds(scene: Scene, p: jax.Array, margin: jax.Array | float = 0.0) -> jax.Array:
+    """Whether points p (..., 2) lie inside the arena bounds shrunk by `margin`. (...)"""
+    b = scene.bounds
+    x, y = p[..., 0], p[..., 1]
+    return (x >= b[0] + margin) & (x <= b[2] - margin) & (y >= b[1] + margin) & (y <= b[3] - margin)

@@ -1,0 +1,195 @@
+"""Data types of the navigation world.
+
+Static parameters (`EnvParams`) are a frozen, hashable dataclass: they fix shapes, counts and
+modes, i.e. everything that changes the compiled program. Everything that may differ per env copy
+or per curriculum stage (scene geometry, pedestrian state, coefficients) is array data in
+`flax.struct` dataclasses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+ACTION_MODES = ("omni", "unicycle")
+PED_MODELS = ("random_walk", "social_force")
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvParams:
+    """Static (compile-time) parameters of the environment. SPEC D1, D2, D8, D9."""
+
+    # Robot (D8).
+    robot_radius: float = 0.2
+    wheel_radius: float = 0.05
+    wheel_base: float = 0.15  # L, centre-to-wheel distance.
+    gear_ratio: float = 1.0  # f.
+    v_max: float = 0.5
+    omega_max: float = 2.0
+    action_mode: str = "omni"
+    # Time (D2).
+    dt: float = 0.25
+    substeps: int = 5
+    episode_time: float = 60.0
+    max_episode_steps: int = 0  # 0: derived as round(episode_time / dt).
+    # Lidar (D8).
+    num_beams: int = 360
+    max_range: float = 3.5
+    lidar_noise_std: float = 0.0
+    obs_bins: int = 40  # 0 = raw beams in the observation.
+    # Goals (D8).
+    goal_radius: float = 0.3
+    goal_clearance: float = 0.4
+    goal_min_dist: float = 1.0
+    goal_max_dist: float = 5.0
+    # Safety filter (D6).
+    safety_filter: bool = False
+    safety_margin: float = 0.05
+    # Pedestrians (D9).
+    ped_model: str = "random_walk"
+    ped_radius: float = 0.25
+    # Padded capacities (D10): scenes with fewer objects are masked.
+    max_segments: int = 16  # Walls + 4 per box.
+    max_circles: int = 4
+    max_boxes: int = 3
+    max_peds: int = 6
+    # Compile the layout-randomisation path (needed when any scenario used with this env randomises).
+    randomize_layouts: bool = True
+    # Sampling.
+    spawn_tries: int = 16
+
+    def __post_init__(self) -> None:
+        checks = [
+            ("robot_radius", self.robot_radius > 0, "> 0"),
+            ("wheel_radius", self.wheel_radius > 0, "> 0"),
+            ("wheel_base", self.wheel_base > 0, "> 0"),
+            ("gear_ratio", self.gear_ratio > 0, "> 0"),
+            ("v_max", self.v_max > 0, "> 0"),
+            ("omega_max", self.omega_max > 0, "> 0"),
+            ("dt", self.dt > 0, "> 0"),
+            ("substeps", self.substeps >= 1, ">= 1"),
+            ("episode_time", self.episode_time > 0, "> 0"),
+            ("max_episode_steps", self.max_episode_steps >= 0, ">= 0 (0 = derived)"),
+            ("num_beams", self.num_beams >= 1, ">= 1"),
+            ("max_range", self.max_range > 0, "> 0"),
+            ("lidar_noise_std", self.lidar_noise_std >= 0, ">= 0"),
+            ("obs_bins", 0 <= self.obs_bins <= self.num_beams, f"in [0, num_beams={self.num_beams}]"),
+            ("goal_radius", self.goal_radius > 0, "> 0"),
+            ("goal_clearance", self.goal_clearance >= 0, ">= 0"),
+            ("goal_min_dist", self.goal_min_dist >= 0, ">= 0"),
+            ("goal_max_dist", self.goal_max_dist > self.goal_min_dist, "> goal_min_dist"),
+            ("safety_margin", self.safety_margin >= 0, ">= 0"),
+            ("ped_radius", self.ped_radius > 0, "> 0"),
+            ("max_segments", self.max_segments >= 1, ">= 1"),
+            ("max_circles", self.max_circles >= 1, ">= 1"),
+            ("max_boxes", self.max_boxes >= 0, ">= 0"),
+            ("max_peds", self.max_peds >= 0, ">= 0"),
+            ("max_segments", self.max_segments >= 4 * self.max_boxes + 1, f">= 4 * max_boxes + 1 = {4 * self.max_boxes + 1}"),
+            ("spawn_tries", self.spawn_tries >= 1, ">= 1"),
+        ]
+        for name, ok, allowed in checks:
+            if not ok:
+                raise ValueError(f"EnvParams.{name}={getattr(self, name)!r} is invalid: must be {allowed}")
+        if self.action_mode not in ACTION_MODES:
+            raise ValueError(f"EnvParams.action_mode={self.action_mode!r}: must be one of {ACTION_MODES}")
+        if self.ped_model not in PED_MODELS:
+            raise ValueError(f"EnvParams.ped_model={self.ped_model!r}: must be one of {PED_MODELS}")
+        if self.obs_bins and self.num_beams % self.obs_bins:
+            raise ValueError(
+                f"EnvParams.obs_bins={self.obs_bins} must divide num_beams={self.num_beams} (or be 0)"
+            )
+
+    @property
+    def episode_steps(self) -> int:
+        """Actions per episode before truncation: `max_episode_steps` or round(episode_time/dt)."""
+        return self.max_episode_steps or max(1, round(self.episode_time / self.dt))
+
+    @property
+    def action_size(self) -> int:
+        return 3 if self.action_mode == "omni" else 2
+
+    @property
+    def lidar_obs_size(self) -> int:
+        return self.obs_bins or self.num_beams
+
+
+@struct.dataclass
+class Scene:
+    """Static geometry of one arena, padded (D10). Boxes and walls are stored as segments."""
+
+    segments: jax.Array  # (max_segments, 4): x0, y0, x1, y1.
+    segment_mask: jax.Array  # (max_segments,) bool.
+    circles: jax.Array  # (max_circles, 3): x, y, r.
+    circle_mask: jax.Array  # (max_circles,) bool.
+    bounds: jax.Array  # (4,): xmin, ymin, xmax, ymax of the arena.
+
+
+@struct.dataclass
+class Pedestrians:
+    """Pedestrian discs (D9); rows beyond the scenario's count are masked out."""
+
+    pos: jax.Array  # (max_peds, 2)
+    vel: jax.Array  # (max_peds, 2)
+    waypoint: jax.Array  # (max_peds, 2)
+    pref_speed: jax.Array  # (max_peds,)
+    timer: jax.Array  # (max_peds,) seconds left before a new waypoint.
+    mask: jax.Array  # (max_peds,) bool.
+
+
+@struct.dataclass
+class RewardCoefs:
+    """Coefficients of the reward, SPEC D4 (array data: changeable without recompiling)."""
+
+    goal_bonus: jax.Array = struct.field(default_factory=lambda: jnp.float32(2500.0))
+    collision_penalty: jax.Array = struct.field(default_factory=lambda: jnp.float32(-2500.0))
+    bearing: jax.Array = struct.field(default_factory=lambda: jnp.float32(1.0))
+    omega: jax.Array = struct.field(default_factory=lambda: jnp.float32(1.0))
+    progress: jax.Array = struct.field(default_factory=lambda: jnp.float32(1.0))
+    near_obstacle: jax.Array = struct.field(default_factory=lambda: jnp.float32(20.0))
+    near_threshold: jax.Array = struct.field(default_factory=lambda: jnp.float32(0.22))
+    speed: jax.Array = struct.field(default_factory=lambda: jnp.float32(4.84))
+    step: jax.Array = struct.field(default_factory=lambda: jnp.float32(1.0))
+
+
+@struct.dataclass
+class ScenarioData:
+    """A scene generator as data (D10): a layout, whether to randomise it, pedestrian settings.
+
+    Switching scenario (curriculum, evaluation) swaps this pytree; shapes come from EnvParams.
+    """
+
+    walls: jax.Array  # (max_segments, 4) fixed segments (arena walls, interior walls).
+    wall_mask: jax.Array  # (max_segments,) bool.
+    discs: jax.Array  # (max_circles, 3) disc obstacles x, y, r (the fixed layout).
+    disc_mask: jax.Array  # (max_circles,) bool.
+    boxes: jax.Array  # (max_boxes, 4) axis-aligned boxes cx, cy, w, h.
+    box_mask: jax.Array  # (max_boxes,) bool.
+    bounds: jax.Array  # (4,) xmin, ymin, xmax, ymax.
+    randomize: jax.Array  # () bool: redraw disc/box centres at every respawn.
+    num_peds: jax.Array  # () int32.
+    ped_speed: jax.Array  # (2,) min, max preferred speed (m/s).
+    ped_waypoint_time: jax.Array  # (2,) min, max seconds before a new waypoint.
+    ped_heading_noise: jax.Array  # () std of heading noise (rad / sqrt(s)).
+
+
+@struct.dataclass
+class EnvState:
+    """Everything that changes during an episode, for one env copy."""
+
+    pose: jax.Array  # (3,): x, y, heading.
+    twist: jax.Array  # (3,): executed world-frame velocity vx, vy, omega.
+    wheel_speeds: jax.Array  # (3,) rad/s.
+    goal: jax.Array  # (2,)
+    d0: jax.Array  # () goal distance when the episode began.
+    start: jax.Array  # (2,) position where the episode began.
+    t: jax.Array  # () int32 actions taken in this episode.
+    collided: jax.Array  # () bool: last step ended in a collision.
+    lidar: jax.Array  # (num_beams,) last raw scan.
+    scene: Scene
+    peds: Pedestrians
+    scenario: ScenarioData
+    coefs: RewardCoefs
+    key: jax.Array
