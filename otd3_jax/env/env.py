@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from otd3_jax.env import fastrand
-from brax.envs.base import Env, State
+from otd3_jax._quiet import Env, State
 
 from otd3_jax.env import kinematics, lidar, observation, pedestrians
 from otd3_jax.env.reward import reward as compute_reward
@@ -116,7 +116,9 @@ class NavEnv(Env):
         """One control period `dt` (D2): safety filter, substeps with collision checks, reward, auto-reset."""
         p = self.params
         es: EnvState = state.pipeline_state
-        key, k_ped, k_wp, k_noise, k_goal, k_respawn = jax.random.split(es.key, 6)
+        # One threefry call per step; the many draws below are hashed from its seed (see fastrand).
+        key, sub = jax.random.split(es.key)
+        k_ped, k_wp, k_noise, k_goal, k_respawn = fastrand.split(sub, 5)
 
         # EXECUTE: the twist the wheels can really give (D1).
         body, wheels = kinematics.execute(action, p)
@@ -159,7 +161,7 @@ class NavEnv(Env):
         new_goal = sample_goal(k_goal, es.scene, pose[:2], p)
         next_goal = stepped.replace(goal=new_goal, d0=jnp.linalg.norm(new_goal - pose[:2]), start=pose[:2],
                                     t=jnp.zeros_like(t), collided=jnp.zeros((), bool))
-        respawn = self._respawn(k_respawn, es.scenario, es.coefs, scan=False).replace(key=key)
+        respawn = self._respawn(k_respawn, es.scenario, es.coefs, scan=False, key=key)
         after = jax.tree.map(lambda a, b: jnp.where(collided, a, b), respawn, next_goal)
         nxt = jax.tree.map(lambda a, b: jnp.where(done, a, b), after, stepped)
 
@@ -189,10 +191,17 @@ class NavEnv(Env):
         return (inside_bounds(es.scene, pred, need) & (static_clearance(es.scene, pred) >= need)
                 & (ped_clearance(es.peds, pred, p.ped_radius) >= need))
 
-    def _respawn(self, key: jax.Array, scenario: ScenarioData, coefs: RewardCoefs, scan: bool = True) -> EnvState:
-        """A fresh EnvState: scene, pedestrians, free pose, goal; lidar scanned when `scan`."""
+    def _respawn(self, seed: jax.Array, scenario: ScenarioData, coefs: RewardCoefs, scan: bool = True,
+                 key: jax.Array | None = None) -> EnvState:
+        """A fresh EnvState drawn from `seed` (key or fastrand seed); lidar scanned when `scan`.
+
+        `key` is the state's next PRNG key (default: derived from `seed`, which must then be a key).
+        """
+        if key is None:
+            key, seed = jax.random.split(seed)
+        key_state = key
+        k_scene, k_peds, k_pose, k_goal, k_noise = fastrand.split(seed, 5)
         p = self.params
-        k_scene, k_peds, k_pose, k_goal, k_noise, key = jax.random.split(key, 6)
         scene = sample_scene(k_scene, scenario, p.randomize_layouts)
         peds = pedestrians.init(k_peds, scene, scenario, p.max_peds, p.ped_radius)
         pose = sample_pose(k_pose, scene, peds, p)
@@ -205,7 +214,7 @@ class NavEnv(Env):
         z3 = jnp.zeros(3, jnp.float32)
         return EnvState(pose=pose, twist=z3, wheel_speeds=z3, goal=goal, d0=jnp.linalg.norm(goal - pose[:2]),
                         start=pose[:2], t=jnp.zeros((), jnp.int32), collided=jnp.zeros((), bool), lidar=ranges,
-                        scene=scene, peds=peds, scenario=scenario, coefs=coefs, key=key)
+                        scene=scene, peds=peds, scenario=scenario, coefs=coefs, key=key_state)
 
     def _observe(self, es: EnvState) -> jax.Array:
         return observation.observe(es.pose, es.twist, es.wheel_speeds, es.collided, es.lidar, es.goal, self.params)
@@ -222,3 +231,8 @@ class NavEnv(Env):
     def relabel_reward(self, next_obs: jax.Array, goal: jax.Array, d0: jax.Array) -> tuple[jax.Array, jax.Array]:
         """(reward, arrived) of a transition ending in `next_obs` for a substitute goal (D4, D7)."""
         return observation.relabel_reward(next_obs, goal, d0, self.params, self.coefs)
+
+    def relabel_transition(self, next_obs: jax.Array, goal: jax.Array, d0: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(reward, terminal) for a substitute goal: terminal on arrival or collision (D3, D7)."""
+        r, arrived = self.relabel_reward(next_obs, goal, d0)
+        return r, arrived | (next_obs[..., self.layout.collision] > 0.5)

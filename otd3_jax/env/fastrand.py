@@ -24,9 +24,22 @@ def _hash(x: jax.Array) -> jax.Array:
     return x ^ (x >> 16)
 
 
+def as_seed(key: jax.Array) -> jax.Array:
+    """A uint32 seed () from a JAX PRNG key (one threefry draw), or a seed passed through."""
+    if not jnp.issubdtype(key.dtype, jax.dtypes.prng_key) and key.dtype == jnp.uint32 and key.shape == ():
+        return key
+    return jax.random.bits(key, (), jnp.uint32)
+
+
+def split(seed: jax.Array, n: int) -> list[jax.Array]:
+    """n independent-looking uint32 seeds from one (by hashing, no threefry)."""
+    seed = as_seed(seed)
+    return [_hash(seed ^ _hash(jnp.uint32(i + 1) * jnp.uint32(_GOLDEN))) for i in range(n)]
+
+
 def uniform(key: jax.Array, shape: tuple[int, ...], minval=0.0, maxval=1.0) -> jax.Array:
-    """Uniform float32 in [minval, maxval) of `shape`, from one threefry seed and a hash."""
-    seed = jax.random.bits(key, (), jnp.uint32)
+    """Uniform float32 in [minval, maxval) of `shape`, from a seed (or key) and a hash."""
+    seed = as_seed(key)
     n = 1
     for s in shape:
         n *= s

@@ -46,7 +46,7 @@ def sample_free_points(key, scene: Scene, n: int, clearance: float, tries: int) 
 def init(key: jax.Array, scene: Scene, scenario: ScenarioData, max_peds: int, ped_radius: float,
          tries: int = 8) -> Pedestrians:
     """Place `scenario.num_peds` pedestrians (max_peds rows, the rest masked) in free space."""
-    k_pos, k_wp, k_speed, k_timer = jax.random.split(key, 4)
+    k_pos, k_wp, k_speed, k_timer = fastrand.split(key, 4)
     pos, _ = sample_free_points(k_pos, scene, max_peds, ped_radius + 0.05, tries)
     wp, _ = sample_free_points(k_wp, scene, max_peds, ped_radius + 0.05, tries)
     speed = fastrand.uniform(k_speed, (max_peds,), minval=scenario.ped_speed[0], maxval=scenario.ped_speed[1])
@@ -115,7 +115,7 @@ def renew_waypoints(peds: Pedestrians, key: jax.Array, scene: Scene, scenario: S
     """New waypoint and timer for pedestrians that arrived, ran out of time or were blocked."""
     arrived = jnp.linalg.norm(peds.waypoint - peds.pos, axis=-1) < WAYPOINT_REACHED
     renew = arrived | (peds.timer <= 0.0) | blocked
-    k_pts, k_t = jax.random.split(key)
+    k_pts, k_t = fastrand.split(key, 2)
     new_wp, _ = sample_free_points(k_pts, scene, peds.pos.shape[0], ped_radius + 0.05, tries)
     new_timer = fastrand.uniform(k_t, peds.timer.shape, minval=scenario.ped_waypoint_time[0],
                                    maxval=scenario.ped_waypoint_time[1])

@@ -150,7 +150,9 @@ def pick_best(score: jax.Array, *values: jax.Array) -> tuple[jax.Array, ...]:
     slower, depending erratically on T.
     """
     score = score.astype(jnp.float32)
-    top = jnp.max(score, axis=-1)
+    top = score[..., 0]
+    for t in range(1, score.shape[-1]):  # Elementwise max chain: fuses, unlike a reduce.
+        top = jnp.maximum(top, score[..., t])
     found = jnp.zeros(top.shape, bool)
     outs = [jnp.zeros(top.shape, v.dtype) for v in values]
     for t in range(score.shape[-1]):

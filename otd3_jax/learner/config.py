@@ -1,0 +1,223 @@
+"""Training configuration: typed dataclasses, the presets of SPEC §5, Hydra-style overrides.
+
+Overrides use Hydra's syntax (`algo=td3 learner.batch_size=256 env.num_beams=36`) and are merged
+by OmegaConf (Hydra's configuration layer) onto a structured config, so an unknown key or a value
+of the wrong type fails at once; `validate` then checks ranges. All of this happens before JAX
+compiles anything.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from omegaconf import MISSING, OmegaConf  # noqa: F401
+from omegaconf.errors import OmegaConfBaseException
+
+ALGOS = ("otd3", "td3", "dqn")
+HER_STRATEGIES = ("none", "final", "future")
+
+
+@dataclass
+class EnvConfig:
+    """Environment options passed to `otd3_jax.env.make` (see `EnvParams` for their meaning)."""
+
+    num_beams: int = 360  # Lidar beams (D8).
+    obs_bins: int = 40  # Min-pooled sectors in the observation (D8); 0 = raw beams.
+    max_range: float = 3.5
+    lidar_noise_std: float = 0.0
+    action_mode: str = "omni"  # omni (3 actions) | unicycle (2).
+    dt: float = 0.25  # Control period (D2).
+    substeps: int = 5
+    episode_time: float = 60.0  # s simulated per goal attempt (D2).
+    safety_filter: bool = False  # D6; on in the otd3 preset.
+    safety_margin: float = 0.05
+
+
+@dataclass
+class LearnerConfig:
+    """TD3 / DQN hyperparameters (SPEC D5, §5)."""
+
+    hidden: tuple[int, ...] = (256, 256)  # MLP widths of actor, critics and Q-network.
+    batch_size: int = 256
+    discount: float = 0.99
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    tau: float = 0.005  # Polyak rate of the target networks.
+    policy_noise: float = 0.2  # Target-policy smoothing std (D5: the paper's "2" read as 0.2).
+    noise_clip: float = 0.5
+    policy_delay: int = 2  # Actor and target updates every `policy_delay` critic updates.
+    expl_noise: float = 0.1  # Gaussian exploration std, relative to the action bound.
+    max_grad_norm: float = 10.0  # Global-norm gradient clipping.
+    reward_scale: float = 0.01  # Rewards are multiplied by this before learning (returns of ±2500).
+    updates_per_step: int = 2  # Gradient updates per vectorised env step.
+    # DQN only.
+    dqn_lr: float = 3e-4
+    dqn_levels: int = 3  # Discrete levels per action dimension: 3 -> {-1, 0, 1}^3 = 27 twists.
+    eps_start: float = 1.0
+    eps_end: float = 0.05
+    eps_decay_steps: int = 200_000  # Env transitions (all copies) over which epsilon decays.
+    target_update_every: int = 0  # DQN hard target update period in updates; 0 = Polyak with tau.
+
+
+@dataclass
+class HerConfig:
+    """Hindsight relabelling (D7)."""
+
+    strategy: str = "none"  # none | final | future.
+    k: int = 1  # Relabelled goals per transition (future); final uses 1.
+    # Fraction of sampled, relabel-eligible transitions that are served relabelled. With k copies
+    # stored per original, the stored-copies scheme corresponds to k / (k + 1).
+    ratio: float = 0.5
+
+
+@dataclass
+class CurriculumConfig:
+    """Static -> crowded curriculum counted in episodes, as in the paper (5000 then 7000)."""
+
+    enabled: bool = False
+    first: str = "train-static"
+    second: str = "train-crowded"
+    first_episodes: int = 5000  # Episodes (all copies) spent in `first`.
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run needs; saved as `config.yaml` in the run directory."""
+
+    algo: str = "otd3"
+    scenario: str = "train-crowded"  # Preset or YAML path; with a curriculum, its second stage.
+    eval_scenario: str = ""  # Default: the training scenario.
+    seed: int = 0
+    num_seeds: int = 1  # Seeds trained at once, vmapped in one program.
+    num_envs: int = 256
+    total_steps: int = 600_000  # Env transitions over all copies (per seed).
+    buffer_size: int = 262_144  # Transitions (rounded to a multiple of num_envs).
+    learning_starts: int = 10_000  # Transitions of uniform-random actions before learning.
+    chunk_steps: int = 50  # Vectorised env steps per compiled chunk (progress, logs, checkpoints).
+    eval_every: int = 4  # Chunks between evaluations (0 = only at the end).
+    eval_envs: int = 64
+    eval_steps: int = 240  # Steps of each evaluation rollout.
+    checkpoint_every: int = 4  # Chunks between checkpoints (0 = only at the end).
+    checkpoint_buffer: bool = True  # Include the replay buffer (exact resume) in checkpoints.
+    run_dir: str = ""  # Default: runs/<algo>-<scenario>-<seed>-<time>.
+    resume: str = ""  # A run directory to continue.
+    progress: bool = True
+    env: EnvConfig = field(default_factory=EnvConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    her: HerConfig = field(default_factory=HerConfig)
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+
+
+def preset(algo: str) -> TrainConfig:
+    """The presets of SPEC §5."""
+    if algo not in ALGOS:
+        raise ValueError(f"algo={algo!r}: must be one of {ALGOS}")
+    cfg = TrainConfig(algo=algo)
+    if algo == "otd3":
+        # The paper's hyperparameters (§4): batch 1024, gamma 0.99, lr 0.003, tau 0.003,
+        # "policy noise 2" (= 0.2, D5), policy update frequency 2; HER final (D7), safety filter (D6).
+        cfg.learner = LearnerConfig(batch_size=1024, discount=0.99, actor_lr=3e-3, critic_lr=3e-3, tau=0.003,
+                                    policy_noise=0.2, noise_clip=0.5, policy_delay=2)
+        cfg.her = HerConfig(strategy="final", k=1)
+        cfg.env.safety_filter = True
+        cfg.curriculum = CurriculumConfig(enabled=True)
+    elif algo == "td3":
+        # Fujimoto et al. 2018: 256-256, lr 3e-4, tau 0.005, batch 256, smoothing 0.2/0.5, delay 2.
+        cfg.learner = LearnerConfig()
+    else:
+        cfg.learner = LearnerConfig(batch_size=256, tau=0.005)
+    return cfg
+
+
+def _check(name: str, ok: bool, allowed: str, value: Any) -> None:
+    if not ok:
+        raise ValueError(f"{name}={value!r} is invalid: must be {allowed}")
+
+
+def validate(cfg: TrainConfig) -> TrainConfig:
+    """Range checks with messages naming the value and the allowed range."""
+    _check("algo", cfg.algo in ALGOS, f"one of {ALGOS}", cfg.algo)
+    _check("num_envs", cfg.num_envs >= 1, ">= 1", cfg.num_envs)
+    _check("num_seeds", cfg.num_seeds >= 1, ">= 1", cfg.num_seeds)
+    _check("total_steps", cfg.total_steps >= cfg.num_envs, f">= num_envs ({cfg.num_envs})", cfg.total_steps)
+    _check("buffer_size", cfg.buffer_size >= cfg.num_envs, f">= num_envs ({cfg.num_envs})", cfg.buffer_size)
+    _check("learning_starts", cfg.learning_starts >= 0, ">= 0", cfg.learning_starts)
+    _check("chunk_steps", cfg.chunk_steps >= 1, ">= 1", cfg.chunk_steps)
+    _check("eval_every", cfg.eval_every >= 0, ">= 0", cfg.eval_every)
+    _check("eval_envs", cfg.eval_envs >= 1, ">= 1", cfg.eval_envs)
+    _check("eval_steps", cfg.eval_steps >= 1, ">= 1", cfg.eval_steps)
+    _check("checkpoint_every", cfg.checkpoint_every >= 0, ">= 0", cfg.checkpoint_every)
+    L = cfg.learner
+    _check("learner.hidden", len(L.hidden) >= 1 and all(h >= 1 for h in L.hidden), "a non-empty list of widths >= 1", L.hidden)
+    _check("learner.batch_size", L.batch_size >= 1, ">= 1", L.batch_size)
+    _check("learner.discount", 0.0 <= L.discount < 1.0, "in [0, 1)", L.discount)
+    for k in ("actor_lr", "critic_lr", "dqn_lr"):
+        _check(f"learner.{k}", getattr(L, k) > 0, "> 0", getattr(L, k))
+    _check("learner.tau", 0.0 < L.tau <= 1.0, "in (0, 1]", L.tau)
+    _check("learner.policy_noise", L.policy_noise >= 0, ">= 0", L.policy_noise)
+    _check("learner.noise_clip", L.noise_clip >= 0, ">= 0", L.noise_clip)
+    _check("learner.policy_delay", L.policy_delay >= 1, ">= 1", L.policy_delay)
+    _check("learner.expl_noise", L.expl_noise >= 0, ">= 0", L.expl_noise)
+    _check("learner.max_grad_norm", L.max_grad_norm > 0, "> 0", L.max_grad_norm)
+    _check("learner.reward_scale", L.reward_scale > 0, "> 0", L.reward_scale)
+    _check("learner.updates_per_step", L.updates_per_step >= 0, ">= 0", L.updates_per_step)
+    _check("learner.dqn_levels", L.dqn_levels >= 2, ">= 2", L.dqn_levels)
+    _check("learner.eps_start", 0 <= L.eps_start <= 1, "in [0, 1]", L.eps_start)
+    _check("learner.eps_end", 0 <= L.eps_end <= L.eps_start, f"in [0, eps_start={L.eps_start}]", L.eps_end)
+    _check("learner.eps_decay_steps", L.eps_decay_steps >= 1, ">= 1", L.eps_decay_steps)
+    _check("learner.target_update_every", L.target_update_every >= 0, ">= 0", L.target_update_every)
+    _check("her.strategy", cfg.her.strategy in HER_STRATEGIES, f"one of {HER_STRATEGIES}", cfg.her.strategy)
+    _check("her.k", cfg.her.k >= 1, ">= 1", cfg.her.k)
+    _check("her.ratio", 0.0 <= cfg.her.ratio <= 1.0, "in [0, 1]", cfg.her.ratio)
+    _check("curriculum.first_episodes", cfg.curriculum.first_episodes >= 0, ">= 0", cfg.curriculum.first_episodes)
+    return cfg
+
+
+def parse_overrides(overrides: list[str]) -> TrainConfig:
+    """Build a TrainConfig from Hydra-style `key=value` overrides (`algo=` picks the preset).
+
+    Raises:
+      ValueError: malformed override, unknown key, wrong type or out-of-range value.
+    """
+    pairs = []
+    for o in overrides:
+        if "=" not in o or o.startswith("="):
+            raise ValueError(f"override {o!r} is not of the form key=value")
+        pairs.append(o)
+    algo = "otd3"
+    for o in pairs:
+        k, v = o.split("=", 1)
+        if k == "algo":
+            algo = v
+    base = OmegaConf.structured(preset(algo))
+    try:
+        merged = OmegaConf.merge(base, OmegaConf.from_dotlist(pairs))
+        cfg = OmegaConf.to_object(merged)
+    except OmegaConfBaseException as e:
+        msg = str(e).splitlines()[0]
+        key = getattr(e, "full_key", None)
+        raise ValueError(f"bad override{f' for {key!r}' if key else ''}: {msg}") from None
+    return validate(cfg)
+
+
+def to_yaml(cfg: TrainConfig) -> str:
+    """The resolved config as YAML."""
+    return OmegaConf.to_yaml(OmegaConf.structured(cfg))
+
+
+def from_yaml(path: str) -> TrainConfig:
+    """Read a saved `config.yaml` back (safe YAML via OmegaConf, checked like overrides)."""
+    try:
+        loaded = OmegaConf.load(path)
+        algo = loaded.get("algo", "otd3")
+        cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(preset(algo)), loaded))
+    except OmegaConfBaseException as e:
+        raise ValueError(f"config file {path}: {str(e).splitlines()[0]}") from None
+    return validate(cfg)
+
+
+def env_kwargs(cfg: TrainConfig) -> dict[str, Any]:
+    """Keyword arguments for `otd3_jax.env.make`."""
+    return dataclasses.asdict(cfg.env)

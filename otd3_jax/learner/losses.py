@@ -1,0 +1,78 @@
+"""TD3 and double-DQN losses as pure functions (the brax `make_losses` pattern).
+
+TD3 (Fujimoto et al. 2018): clipped double-Q target with target-policy smoothing,
+    y = r + gamma * (1 - terminal) * min_i Q'_i(s', clip(mu'(s') + clip(eps, -c, c), -1, 1)),
+    eps ~ N(0, sigma^2); critic loss = sum_i mean (Q_i(s, a) - y)^2; actor loss = -mean Q_1(s, mu(s)).
+Time-outs are not terminal (the buffer stores `terminal` = arrival or collision only), so the
+target bootstraps through them. Double DQN: y = r + gamma (1 - terminal) Q'(s', argmax_a Q(s', a)).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+
+
+def td3_target(reward, terminal, next_obs, key, target_actor: Callable, target_critic: Callable,
+               discount: float, policy_noise: float, noise_clip: float) -> jax.Array:
+    """The clipped double-Q target y (B,), with target-policy smoothing."""
+    a_next = target_actor(next_obs)
+    noise = jnp.clip(policy_noise * jax.random.normal(key, a_next.shape), -noise_clip, noise_clip)
+    a_next = jnp.clip(a_next + noise, -1.0, 1.0)
+    q1, q2 = target_critic(next_obs, a_next)
+    return reward + discount * (1.0 - terminal.astype(jnp.float32)) * jnp.minimum(q1, q2)
+
+
+def make_td3_losses(actor, critic, discount: float, policy_noise: float, noise_clip: float):
+    """Returns (critic_loss, actor_loss) closures over the flax modules.
+
+    critic_loss(critic_params, target_actor_params, target_critic_params, batch, key) -> (loss, aux)
+    actor_loss(actor_params, critic_params, batch) -> (loss, aux)
+    """
+
+    def critic_loss(critic_params, target_actor_params, target_critic_params, batch: dict, key):
+        y = td3_target(batch["reward"], batch["terminal"], batch["next_obs"], key,
+                       lambda o: actor.apply(target_actor_params, o),
+                       lambda o, a: critic.apply(target_critic_params, o, a),
+                       discount, policy_noise, noise_clip)
+        y = jax.lax.stop_gradient(y)
+        q1, q2 = critic.apply(critic_params, batch["obs"], batch["action"])
+        loss = jnp.mean((q1 - y) ** 2) + jnp.mean((q2 - y) ** 2)
+        return loss, dict(q=jnp.mean(q1), target=jnp.mean(y))
+
+    def actor_loss(actor_params, critic_params, batch: dict):
+        q1, _ = critic.apply(critic_params, batch["obs"], actor.apply(actor_params, batch["obs"]))
+        return -jnp.mean(q1), {}
+
+    return critic_loss, actor_loss
+
+
+def double_dqn_target(reward, terminal, next_obs, q_online: Callable, q_target: Callable,
+                      discount: float) -> jax.Array:
+    """y (B,) = r + gamma (1 - terminal) Q_target(s', argmax_a Q_online(s', a))."""
+    a_star = jnp.argmax(q_online(next_obs), axis=-1)
+    q_next = jnp.take_along_axis(q_target(next_obs), a_star[:, None], axis=-1)[:, 0]
+    return reward + discount * (1.0 - terminal.astype(jnp.float32)) * q_next
+
+
+def make_dqn_loss(qnet, discount: float):
+    """dqn_loss(q_params, target_params, batch) -> (loss, aux); batch['action'][:, 0] is the index."""
+
+    def dqn_loss(q_params, target_params, batch: dict):
+        y = jax.lax.stop_gradient(double_dqn_target(
+            batch["reward"], batch["terminal"], batch["next_obs"],
+            lambda o: qnet.apply(q_params, o), lambda o: qnet.apply(target_params, o), discount))
+        q = qnet.apply(q_params, batch["obs"])
+        idx = batch["action"][:, 0].astype(jnp.int32)
+        q_a = jnp.take_along_axis(q, idx[:, None], axis=-1)[:, 0]
+        return jnp.mean(optax.huber_loss(q_a - y)), dict(q=jnp.mean(q_a), target=jnp.mean(y))
+
+    return dqn_loss
+
+
+def polyak(target: Any, online: Any, tau: float) -> Any:
+    """target <- tau * online + (1 - tau) * target (the *target* parameters move)."""
+    return optax.incremental_update(online, target, tau)

@@ -1,0 +1,68 @@
+"""Flax networks: deterministic actor, twin critics (TD3) and a Q-network over discrete twists (DQN)."""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class MLP(nn.Module):
+    """ReLU MLP with LayerNorm after each hidden layer (stabilises TD3 at the paper's lr 3e-3)."""
+
+    hidden: Sequence[int]
+    out: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for h in self.hidden:
+            x = nn.relu(nn.LayerNorm()(nn.Dense(h)(x)))
+        return nn.Dense(self.out, kernel_init=nn.initializers.uniform(3e-3))(x)
+
+
+class Actor(nn.Module):
+    """mu(obs) in [-1, 1]^act_dim. obs (..., D) -> (..., A)."""
+
+    hidden: Sequence[int]
+    act_dim: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        return jnp.tanh(MLP(self.hidden, self.act_dim)(obs))
+
+
+class TwinCritic(nn.Module):
+    """Two independent Q(obs, action). (..., D), (..., A) -> (q1 (...), q2 (...))."""
+
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array]:
+        x = jnp.concatenate([obs, action], -1)
+        q1 = MLP(self.hidden, 1, name="q1")(x)[..., 0]
+        q2 = MLP(self.hidden, 1, name="q2")(x)[..., 0]
+        return q1, q2
+
+
+class QNetwork(nn.Module):
+    """Q(obs, .) over a discrete action table. (..., D) -> (..., num_actions)."""
+
+    hidden: Sequence[int]
+    num_actions: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        return MLP(self.hidden, self.num_actions)(obs)
+
+
+def twist_table(act_dim: int, levels: int) -> np.ndarray:
+    """DQN's discrete actions: every combination of `levels` evenly spaced values in [-1, 1].
+
+    Returns (levels**act_dim, act_dim) float32; for omni and 3 levels, the 27 twists in {-1,0,1}^3.
+    """
+    vals = np.linspace(-1.0, 1.0, levels)
+    return np.array(list(itertools.product(vals, repeat=act_dim)), np.float32)

@@ -1,0 +1,78 @@
+"""Hindsight experience replay (SPEC D7; Algorithm 1 lines 5, 20, 33-39).
+
+The paper stores every transition of an episode that missed its goal a second time, with the final
+achieved position as the goal and the reward recomputed. With the per-copy buffer layout this is done
+at sampling time: a sampled transition whose episode has ended (and, for `final`, failed) is served
+relabelled with probability k / (k + 1) — exactly the share relabelled copies would have among the
+stored rows of such episodes (k = 1 for `final`: the original and one copy).
+
+- `final`: the goal is the episode's final achieved position; for an episode that ended in a
+  collision, the position reached just before it (never the collision point).
+- `future`: the goal is the position achieved at a uniformly drawn later step of the same episode.
+
+Relabelled goals recompute every goal-dependent part through the env's own functions: the goal block
+of both observations, the reward (D4) with d0 measured from the episode's start, and the arrival
+flag, which makes the transition terminal.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from otd3_jax.learner import buffer as B
+
+
+class GoalFns(NamedTuple):
+    """What relabelling needs from a goal-conditioned env (NavEnv provides all three)."""
+
+    achieved_goal: Callable  # obs (..., D) -> (..., 2)
+    relabel: Callable  # (obs (..., D), goal (..., 2)) -> obs
+    relabel_transition: Callable  # (next_obs, goal, d0) -> (reward (...), terminal (...) bool)
+
+
+def relabel_batch(buf: B.Buffer, rows: jax.Array, cols: jax.Array, batch: dict, key: jax.Array,
+                  strategy: str, k: int, fns: GoalFns, reward_scale: float) -> dict:
+    """Relabel part of a sampled batch in place of the originals.
+
+    Args:
+      buf: the buffer the batch came from; rows, cols: (B,) where it came from.
+      batch: dict from `buffer.gather` (rewards unscaled).
+      strategy: "final" | "future" (anything else returns the batch unchanged).
+    Returns:
+      The batch with `reward` scaled by reward_scale, plus `relabelled` (B,) bool.
+    """
+    n = rows.shape[0]
+    none = jnp.zeros((n,), bool)
+    if strategy not in ("final", "future"):
+        return dict(batch, reward=batch["reward"] * reward_scale, relabelled=none)
+    C = buf.columns
+    ep = buf.episode[rows, cols]
+    slot = ep % C
+    known = (buf.ep_id[rows, slot] == ep) & (ep >= 0)
+    status = buf.ep_status[rows, slot]
+    k_coin, k_future = jax.random.split(key)
+    if strategy == "final":
+        eligible = known & (status == B.FAILED)
+        goal = buf.ep_final[rows, slot]
+        share = 0.5
+    else:
+        eligible = known & (status != B.RUNNING)
+        span = (buf.ep_end[rows, slot] % C - cols) % C  # Later steps of the same episode.
+        off = jnp.floor(jax.random.uniform(k_future, (n,)) * (span + 1)).astype(jnp.int32)
+        goal = fns.achieved_goal(buf.next_obs[rows, (cols + off) % C])
+        share = k / (k + 1.0)
+    use = eligible & (jax.random.uniform(k_coin, (n,)) < share)
+    d0 = jnp.linalg.norm(goal - buf.ep_start[rows, slot], axis=-1)
+    r, terminal = fns.relabel_transition(batch["next_obs"], goal, d0)
+    out = dict(
+        obs=jnp.where(use[:, None], fns.relabel(batch["obs"], goal), batch["obs"]),
+        next_obs=jnp.where(use[:, None], fns.relabel(batch["next_obs"], goal), batch["next_obs"]),
+        action=batch["action"],
+        reward=jnp.where(use, r, batch["reward"]) * reward_scale,
+        terminal=jnp.where(use, terminal, batch["terminal"]),
+        relabelled=use,
+    )
+    return out

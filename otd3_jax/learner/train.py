@@ -1,0 +1,338 @@
+"""The training loop as pure functions: `make_trainer(config)` and `make_train(config) -> train(key)`.
+
+One `TrainState` pytree holds everything (params, targets, optimizer states, replay buffer, env
+states, key, counters): one scan carry, one checkpoint, one thing to shard. A *chunk* is
+`chunk_steps` vectorised env steps under `lax.scan`; each step acts in all copies, writes one buffer
+column and runs `updates_per_step` gradient updates. The Python driver (`otd3_jax.learner.run`) calls
+jitted chunks and does logging, evaluation and checkpoints in between; `train(key)` runs every chunk
+inside one jittable, vmappable function (many seeds in one program).
+
+The learner needs only brax's `Env` interface (`reset`, `step`, `observation_size`, `action_size`,
+`info["truncation"]`); `info["last_obs"]` is used as the true next observation when present, and
+hindsight relabelling additionally needs the env's goal functions (`achieved_goal`, `relabel`,
+`relabel_transition`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from otd3_jax import env as E
+from otd3_jax.env.scenarios import get_spec, to_data
+from otd3_jax.learner import buffer as B
+from otd3_jax.learner import losses as L
+from otd3_jax.learner.config import TrainConfig, env_kwargs, validate
+from otd3_jax.learner.networks import Actor, QNetwork, TwinCritic, twist_table
+from otd3_jax.learner.relabel import GoalFns, relabel_batch
+
+
+@struct.dataclass
+class TrainState:
+    params: dict  # {"actor", "critic"} (TD3) or {"q"} (DQN)
+    target: dict  # Target copies of `params`.
+    opt: dict  # Optimizer states, same keys.
+    buffer: B.Buffer
+    env_state: Any  # brax State batched over num_envs copies.
+    key: jax.Array
+    env_steps: jax.Array  # () int32 transitions collected (all copies).
+    updates: jax.Array  # () int32 critic / Q updates done.
+    episodes: jax.Array  # () int32 episodes ended (all copies), for the curriculum.
+    stage: jax.Array  # () int32 curriculum stage.
+
+
+METRICS = ("reward", "goals", "static_collisions", "ped_collisions", "timeouts", "episodes", "overrides",
+           "critic_loss", "actor_loss", "q", "relabelled", "loss_count", "actor_count", "steps")
+
+
+class Trainer(NamedTuple):
+    config: TrainConfig
+    env: Any
+    eval_env: Any
+    init: Callable  # key -> TrainState
+    chunk: Callable  # TrainState -> (TrainState, metrics dict of sums)
+    evaluate: Callable  # (params, key) -> metrics dict
+    policy: Callable  # (params, obs) -> action, deterministic
+    stages: tuple  # ScenarioData per curriculum stage
+
+
+def build_env(cfg: TrainConfig, scenario: str):
+    """The env for a scenario, padded to share one compiled program with all presets."""
+    return E.make(scenario, **env_kwargs(cfg))
+
+
+def make_trainer(cfg: TrainConfig) -> Trainer:
+    """Build the pure pieces of training for a validated config (nothing is compiled here)."""
+    cfg = validate(cfg)
+    env = build_env(cfg, cfg.scenario)
+    eval_env = build_env(cfg, cfg.eval_scenario or cfg.scenario)
+    N, D, A = cfg.num_envs, env.observation_size, env.action_size
+    lc = cfg.learner
+    is_dqn = cfg.algo == "dqn"
+    her = cfg.her.strategy if cfg.her.strategy != "none" else None
+    if her and not all(hasattr(env, f) for f in ("achieved_goal", "relabel", "relabel_transition")):
+        raise ValueError(f"her.strategy={cfg.her.strategy!r} needs an env with goal functions")
+    fns = GoalFns(env.achieved_goal, env.relabel, env.relabel_transition) if her else None
+    columns = B.columns_for(cfg.buffer_size, N)
+    if cfg.curriculum.enabled:
+        stages = (to_data(get_spec(cfg.curriculum.first), env.params), env.scenario)
+    else:
+        stages = (env.scenario,)
+
+    # NETWORKS AND OPTIMIZERS
+    hidden = tuple(lc.hidden)
+    if is_dqn:
+        table = jnp.asarray(twist_table(A, lc.dqn_levels))
+        qnet = QNetwork(hidden, table.shape[0])
+        dqn_loss = L.make_dqn_loss(qnet, lc.discount)
+        q_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.dqn_lr))
+        store_dim = 1
+    else:
+        actor, critic = Actor(hidden, A), TwinCritic(hidden)
+        critic_loss, actor_loss = L.make_td3_losses(actor, critic, lc.discount, lc.policy_noise, lc.noise_clip)
+        a_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.actor_lr))
+        c_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.critic_lr))
+        store_dim = A
+
+    def policy(params, obs):
+        """Deterministic action (..., A) in [-1, 1]."""
+        if is_dqn:
+            return table[jnp.argmax(qnet.apply(params["q"], obs), axis=-1)]
+        return actor.apply(params["actor"], obs)
+
+    def init_params(key):
+        dummy_o, dummy_a = jnp.zeros((1, D)), jnp.zeros((1, A))
+        if is_dqn:
+            p = {"q": qnet.init(key, dummy_o)}
+            return p, p, {"q": q_tx.init(p["q"])}
+        ka, kc = jax.random.split(key)
+        p = {"actor": actor.init(ka, dummy_o), "critic": critic.init(kc, dummy_o, dummy_a)}
+        return p, p, {"actor": a_tx.init(p["actor"]), "critic": c_tx.init(p["critic"])}
+
+    def reset_envs(key, scenario):
+        return jax.vmap(lambda k: env.reset_with(k, scenario))(jax.random.split(key, N))
+
+    def init(key) -> TrainState:
+        k_p, k_e, key = jax.random.split(key, 3)
+        params, target, opt = init_params(k_p)
+        env_state = reset_envs(k_e, stages[0])
+        buf = B.init(N, columns, D, store_dim, env.achieved_goal(env_state.obs) if her else jnp.zeros((N, 2)))
+        z = jnp.zeros((), jnp.int32)
+        return TrainState(params=params, target=target, opt=opt, buffer=buf, env_state=env_state, key=key,
+                          env_steps=z, updates=z, episodes=z, stage=z)
+
+    # UPDATES
+    def sample(buf, key):
+        k_i, k_h = jax.random.split(key)
+        rows, cols = B.sample_indices(buf, k_i, lc.batch_size)
+        batch = B.gather(buf, rows, cols)
+        return relabel_batch(buf, rows, cols, batch, k_h, her or "none", cfg.her.k, fns, lc.reward_scale)
+
+    def td3_update(ts: TrainState, key) -> tuple[TrainState, dict]:
+        k_b, k_n = jax.random.split(key)
+        batch = sample(ts.buffer, k_b)
+        (c_loss, aux), g = jax.value_and_grad(critic_loss, has_aux=True)(
+            ts.params["critic"], ts.target["actor"], ts.target["critic"], batch, k_n)
+        upd, c_opt = c_tx.update(g, ts.opt["critic"], ts.params["critic"])
+        critic_p = optax.apply_updates(ts.params["critic"], upd)
+        updates = ts.updates + 1
+
+        def delayed(_):  # Actor and target updates every policy_delay critic updates.
+            (a_loss, _), ga = jax.value_and_grad(actor_loss, has_aux=True)(ts.params["actor"], critic_p, batch)
+            upd_a, a_opt = a_tx.update(ga, ts.opt["actor"], ts.params["actor"])
+            actor_p = optax.apply_updates(ts.params["actor"], upd_a)
+            target = {"actor": L.polyak(ts.target["actor"], actor_p, lc.tau),
+                      "critic": L.polyak(ts.target["critic"], critic_p, lc.tau)}
+            return actor_p, a_opt, target, a_loss, jnp.float32(1.0)
+
+        def skip(_):
+            return ts.params["actor"], ts.opt["actor"], ts.target, jnp.float32(0.0), jnp.float32(0.0)
+
+        actor_p, a_opt, target, a_loss, did = jax.lax.cond(updates % lc.policy_delay == 0, delayed, skip, None)
+        ts = ts.replace(params={"actor": actor_p, "critic": critic_p}, target=target,
+                        opt={"actor": a_opt, "critic": c_opt}, updates=updates)
+        m = dict(critic_loss=c_loss, actor_loss=a_loss * did, q=aux["q"], actor_count=did,
+                 relabelled=jnp.mean(batch["relabelled"].astype(jnp.float32)))
+        return ts, m
+
+    def dqn_update(ts: TrainState, key) -> tuple[TrainState, dict]:
+        batch = sample(ts.buffer, key)
+        (loss, aux), g = jax.value_and_grad(dqn_loss, has_aux=True)(ts.params["q"], ts.target["q"], batch)
+        upd, q_opt = q_tx.update(g, ts.opt["q"], ts.params["q"])
+        q_p = optax.apply_updates(ts.params["q"], upd)
+        updates = ts.updates + 1
+        if lc.target_update_every:
+            tgt = jax.tree.map(lambda t, o: jnp.where(updates % lc.target_update_every == 0, o, t), ts.target["q"], q_p)
+        else:
+            tgt = L.polyak(ts.target["q"], q_p, lc.tau)
+        ts = ts.replace(params={"q": q_p}, target={"q": tgt}, opt={"q": q_opt}, updates=updates)
+        m = dict(critic_loss=loss, actor_loss=jnp.float32(0.0), q=aux["q"], actor_count=jnp.float32(0.0),
+                 relabelled=jnp.mean(batch["relabelled"].astype(jnp.float32)))
+        return ts, m
+
+    update = dqn_update if is_dqn else td3_update
+
+    def learn(ts: TrainState, key) -> tuple[TrainState, dict]:
+        def body(ts, k):
+            return update(ts, k)
+        ts, m = jax.lax.scan(body, ts, jax.random.split(key, lc.updates_per_step))
+        m = jax.tree.map(jnp.sum, m)
+        m["loss_count"] = jnp.float32(lc.updates_per_step)
+        return ts, m
+
+    def no_learn(ts: TrainState, key):
+        z = jnp.float32(0.0)
+        return ts, dict(critic_loss=z, actor_loss=z, q=z, actor_count=z, relabelled=z, loss_count=z)
+
+    # ACTING
+    def act(ts: TrainState, key) -> tuple[jax.Array, jax.Array]:
+        """(env actions (N, A), stored actions (N, store_dim))."""
+        obs = ts.env_state.obs
+        k_r, k_n = jax.random.split(key)
+        warm = ts.env_steps < cfg.learning_starts
+        if is_dqn:
+            frac = jnp.clip(ts.env_steps / lc.eps_decay_steps, 0.0, 1.0)
+            eps = jnp.where(warm, 1.0, lc.eps_start + frac * (lc.eps_end - lc.eps_start))
+            greedy = jnp.argmax(qnet.apply(ts.params["q"], obs), axis=-1)
+            rand = jax.random.randint(k_r, (N,), 0, table.shape[0])
+            idx = jnp.where(jax.random.uniform(k_n, (N,)) < eps, rand, greedy)
+            return table[idx], idx[:, None].astype(jnp.float32)
+        mu = actor.apply(ts.params["actor"], obs)
+        noisy = jnp.clip(mu + lc.expl_noise * jax.random.normal(k_n, mu.shape), -1.0, 1.0)
+        a = jnp.where(warm, jax.random.uniform(k_r, mu.shape, minval=-1.0, maxval=1.0), noisy)
+        return a, a
+
+    def env_step(ts: TrainState, _) -> tuple[TrainState, dict]:
+        # COLLECT
+        key, k_act, k_learn = jax.random.split(ts.key, 3)
+        action, stored = act(ts, k_act)
+        nxt = jax.vmap(env.step)(ts.env_state, action)
+        next_obs = nxt.info.get("last_obs", nxt.obs)
+        trunc = nxt.info.get("truncation", jnp.zeros_like(nxt.done))
+        done = nxt.done > 0.5
+        terminal = done & (trunc < 0.5)
+        # STORE (final position for HER: before the collision when the episode ended in one, D7)
+        if her:
+            collided = (nxt.metrics["static_collisions"] + nxt.metrics["ped_collisions"]) > 0.5
+            final = jnp.where(collided[:, None], env.achieved_goal(ts.env_state.obs), env.achieved_goal(next_obs))
+            succeeded = nxt.metrics["goals"] > 0.5
+            start = env.achieved_goal(nxt.obs)
+        else:
+            final = start = jnp.zeros((N, 2))
+            succeeded = jnp.zeros((N,), bool)
+        buf = B.insert(ts.buffer, ts.env_state.obs, stored, nxt.reward, next_obs, terminal, done, succeeded,
+                       final, start)
+        ts = ts.replace(buffer=buf, env_state=nxt, key=key, env_steps=ts.env_steps + N,
+                        episodes=ts.episodes + jnp.sum(done).astype(jnp.int32))
+        # LEARN
+        ready = (ts.env_steps >= cfg.learning_starts) & (B.size(buf) >= lc.batch_size)
+        ts, lm = jax.lax.cond(ready & (lc.updates_per_step > 0), learn, no_learn, ts, k_learn)
+        m = {k: jnp.sum(nxt.metrics.get(k, jnp.zeros(N))) for k in
+             ("goals", "static_collisions", "ped_collisions", "timeouts", "episodes", "overrides")}
+        m["episodes"] = jnp.sum(nxt.done)
+        m["reward"] = jnp.mean(nxt.reward)
+        m["steps"] = jnp.float32(1.0)
+        return ts, {**m, **lm}
+
+    def advance_curriculum(ts: TrainState) -> TrainState:
+        """Switch every copy to the crowded stage once `first_episodes` episodes have ended."""
+        if len(stages) < 2:
+            return ts
+        go = (ts.stage == 0) & (ts.episodes >= cfg.curriculum.first_episodes)
+
+        def switch(ts):
+            k, key = jax.random.split(ts.key)
+            return ts.replace(env_state=reset_envs(k, stages[1]), key=key, stage=jnp.ones((), jnp.int32))
+
+        return jax.lax.cond(go, switch, lambda ts: ts, ts)
+
+    def chunk(ts: TrainState) -> tuple[TrainState, dict]:
+        ts, m = jax.lax.scan(env_step, ts, None, length=cfg.chunk_steps)
+        m = {k: jnp.sum(v) for k, v in m.items()}
+        return advance_curriculum(ts), m
+
+    eval_scenario = eval_env.scenario
+
+    def evaluate(params, key) -> dict:
+        """Deterministic policy, `eval_envs` copies, `eval_steps` steps on the eval scenario."""
+        st = jax.vmap(lambda k: eval_env.reset_with(k, eval_scenario))(jax.random.split(key, cfg.eval_envs))
+
+        def body(st, _):
+            st = jax.vmap(eval_env.step)(st, policy(params, st.obs))
+            keys = ("goals", "static_collisions", "ped_collisions", "timeouts", "episodes")
+            return st, {**{k: jnp.sum(st.metrics[k]) for k in keys}, "reward": jnp.mean(st.reward)}
+
+        _, m = jax.lax.scan(body, st, None, length=cfg.eval_steps)
+        m = {k: jnp.sum(v) for k, v in m.items()}
+        ended = jnp.maximum(m["episodes"], 1.0)
+        return dict(success_rate=m["goals"] / ended,
+                    collision_rate=(m["static_collisions"] + m["ped_collisions"]) / ended,
+                    timeout_rate=m["timeouts"] / ended, goals=m["goals"], episodes=m["episodes"],
+                    avg_reward=m["reward"] / cfg.eval_steps)
+
+    return Trainer(cfg, env, eval_env, init, chunk, evaluate, policy, stages)
+
+
+def num_chunks(cfg: TrainConfig) -> int:
+    """Chunks needed for total_steps transitions (at least 1)."""
+    per_chunk = cfg.num_envs * cfg.chunk_steps
+    return max(1, -(-cfg.total_steps // per_chunk))
+
+
+def make_train(cfg: TrainConfig) -> Callable[[jax.Array], tuple[TrainState, dict, dict]]:
+    """`train(key) -> (final TrainState, per-chunk metrics (num_chunks,), final eval metrics)`.
+
+    Pure and jittable; `jax.vmap(train)(keys)` trains several seeds in one compiled program.
+    """
+    tr = make_trainer(cfg)
+    n = num_chunks(cfg)
+
+    def train(key):
+        k_init, k_eval = jax.random.split(key)
+        ts = tr.init(k_init)
+        ts, metrics = jax.lax.scan(lambda ts, _: tr.chunk(ts), ts, None, length=n)
+        return ts, metrics, tr.evaluate(ts.params, k_eval)
+
+    return train
+
+
+def summarize(m: dict) -> dict:
+    """Per-chunk sums -> readable metrics (rates over ended episodes, mean losses)."""
+    get = lambda k: float(m[k])  # noqa: E731
+    ended = max(get("episodes"), 1.0)
+    lc, ac = max(get("loss_count"), 1.0), max(get("actor_count"), 1.0)
+    lives = max(get("static_collisions") + get("ped_collisions"), 1.0)
+    return {
+        "training/avg_reward": get("reward") / max(get("steps"), 1.0),
+        "training/success_rate": get("goals") / ended,
+        "training/collision_rate": (get("static_collisions") + get("ped_collisions")) / ended,
+        "training/static_collision_rate": get("static_collisions") / ended,
+        "training/ped_collision_rate": get("ped_collisions") / ended,
+        "training/timeout_rate": get("timeouts") / ended,
+        "training/goals_per_life": get("goals") / lives,
+        "training/episodes": get("episodes"),
+        "training/override_rate": get("overrides") / max(get("steps"), 1.0),
+        "training/critic_loss": get("critic_loss") / lc,
+        "training/actor_loss": get("actor_loss") / ac,
+        "training/q": get("q") / lc,
+        "training/relabelled_frac": get("relabelled") / lc,
+    }
+
+
+def replace_config(cfg: TrainConfig, **kw) -> TrainConfig:
+    """dataclasses.replace for nested keys written as 'learner.batch_size'."""
+    cfg = dataclasses.replace(cfg)
+    for k, v in kw.items():
+        parts = k.split(".")
+        obj = cfg
+        for p in parts[:-1]:
+            sub = dataclasses.replace(getattr(obj, p))
+            setattr(obj, p, sub)
+            obj = sub
+        setattr(obj, parts[-1], v)
+    return validate(cfg)
