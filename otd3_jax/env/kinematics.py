@@ -44,12 +44,13 @@ def rotation(theta: jax.Array) -> jax.Array:
 
 
 def wheel_limit(params: EnvParams) -> float:
-    """Per-wheel speed limit (rad/s): the fastest wheel when driving at (v_max, 0, 0) or omega_max.
+    """Per-wheel speed limit (rad/s): the fastest wheel when driving at (v_max, 0, 0), (0, v_max, 0) or omega_max.
 
     Chosen so that each pure command of the action box is feasible; mixed commands saturate.
     """
     J = inverse_matrix(params.wheel_radius, params.wheel_base, params.gear_ratio)
-    return float(max(np.abs(J @ [params.v_max, 0.0, 0.0]).max(), np.abs(J @ [0.0, 0.0, params.omega_max]).max()))
+    pure = ([params.v_max, 0.0, 0.0], [0.0, params.v_max, 0.0], [0.0, 0.0, params.omega_max])
+    return float(max(np.abs(J @ c).max() for c in pure))
 
 
 def inverse_kinematics(body_twist: jax.Array, params: EnvParams) -> jax.Array:

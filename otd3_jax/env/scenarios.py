@@ -94,7 +94,8 @@ class ScenarioSpec:
 
     def scene(self) -> Scene:
         """The fixed layout as a Scene, exactly sized."""
-        return make_scene(circles=self.discs, segments=self.all_segments, bounds=(0.0, 0.0, *self.arena))
+        segs = arena_walls(*self.arena) + [tuple(s) for s in self.segments]
+        return make_scene(circles=self.discs, segments=segs, boxes=self.boxes, bounds=(0.0, 0.0, *self.arena))
 
 
 # A fixed layout per preset, in an 8 m x 8 m arena.
@@ -269,7 +270,7 @@ def _box_edges(boxes: jax.Array) -> jax.Array:
     return segs.reshape(-1, 4)
 
 
-def _randomize_centres(key, data: ScenarioData, tries: int = 8) -> tuple[jax.Array, jax.Array]:
+def _randomize_centres(key, data: ScenarioData, tries: int = 16) -> tuple[jax.Array, jax.Array]:
     """Redraw disc and box centres uniformly, each away from the ones already placed."""
     lo, hi = data.bounds[:2], data.bounds[2:]
     discs, boxes = data.discs, data.boxes
@@ -308,4 +309,4 @@ def sample_scene(key: jax.Array, data: ScenarioData, randomize_layouts: bool = T
     segments = jnp.concatenate([data.walls, _box_edges(boxes)])
     seg_mask = jnp.concatenate([data.wall_mask, jnp.repeat(data.box_mask, 4)])
     return Scene(segments=segments, segment_mask=seg_mask, circles=discs, circle_mask=data.disc_mask,
-                 bounds=data.bounds)
+                 bounds=data.bounds, boxes=boxes, box_mask=data.box_mask)

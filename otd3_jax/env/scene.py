@@ -80,12 +80,15 @@ def make_scene(
     c_arr[: len(circ)] = np.array(circ, np.float32).reshape(-1, 3)
     s_arr = np.zeros((ns, 4), np.float32)
     s_arr[: len(segs)] = np.array(segs, np.float32).reshape(-1, 4)
+    b_arr = np.array([[float(v) for v in b] for b in boxes], np.float32).reshape(-1, 4)
     return Scene(
         segments=jnp.asarray(s_arr),
         segment_mask=jnp.arange(ns) < len(segs),
         circles=jnp.asarray(c_arr),
         circle_mask=jnp.arange(nc) < len(circ),
         bounds=jnp.asarray(bounds, jnp.float32),
+        boxes=jnp.asarray(b_arr),
+        box_mask=jnp.ones((len(b_arr),), bool),
     )
 
 
@@ -108,7 +111,7 @@ def point_segment_distance(px: jax.Array, py: jax.Array, seg: jax.Array) -> jax.
 def static_clearance(scene: Scene, p: jax.Array) -> jax.Array:
     """Distance from points p (..., 2) to the nearest static surface (segments, disc rims). (...)
 
-    Negative inside a disc. Masked geometry counts as infinitely far.
+    Negative inside a disc or a box. Masked geometry counts as infinitely far.
     """
     return static_clearance_xy(scene, p[..., 0], p[..., 1])
 
@@ -123,6 +126,10 @@ def static_clearance_xy(scene: Scene, px: jax.Array, py: jax.Array) -> jax.Array
         cx, cy, r = scene.circles[j, 0], scene.circles[j, 1], scene.circles[j, 2]
         d = jnp.sqrt((px - cx) ** 2 + (py - cy) ** 2) - r
         best = jnp.minimum(best, jnp.where(scene.circle_mask[j], d, FAR))
+    for j in range(scene.boxes.shape[0]):  # Box edges are segments above; here only the interior.
+        depth = jnp.minimum(0.5 * scene.boxes[j, 2] - jnp.abs(px - scene.boxes[j, 0]),
+                            0.5 * scene.boxes[j, 3] - jnp.abs(py - scene.boxes[j, 1]))
+        best = jnp.minimum(best, jnp.where(scene.box_mask[j] & (depth > 0.0), -depth, FAR))
     return best
 
 

@@ -125,6 +125,9 @@ class Scene:
     circles: jax.Array  # (max_circles, 3): x, y, r.
     circle_mask: jax.Array  # (max_circles,) bool.
     bounds: jax.Array  # (4,): xmin, ymin, xmax, ymax of the arena.
+    # Boxes again as (cx, cy, w, h), so that their *interior* counts as inside geometry.
+    boxes: jax.Array = struct.field(default_factory=lambda: jnp.zeros((0, 4), jnp.float32))  # (max_boxes, 4)
+    box_mask: jax.Array = struct.field(default_factory=lambda: jnp.zeros((0,), bool))  # (max_boxes,)
 
 
 @struct.dataclass

@@ -81,18 +81,21 @@ def insert(buf: Buffer, obs, action, reward, next_obs, terminal, done, succeeded
     C = buf.columns
     c = buf.col % C
     put = lambda arr, v: jax.lax.dynamic_update_index_in_dim(arr, v.astype(arr.dtype), c, 1)  # noqa: E731
-    rows = jnp.arange(buf.num_envs)
+    # Per-copy table writes at each copy's own slot: a vmapped update, so one scatter of N entries
+    # (batched over the copy axis, which keeps it local when that axis is sharded).
+    get = jax.vmap(lambda t, i: t[i])
+    setv = jax.vmap(lambda t, i, v: t.at[i].set(v))
     slot = buf.cur_ep % C
     status = jnp.where(succeeded, SUCCEEDED, FAILED)
-    ep_status = buf.ep_status.at[rows, slot].set(jnp.where(done, status, buf.ep_status[rows, slot]))
-    ep_final = buf.ep_final.at[rows, slot].set(jnp.where(done[:, None], final_pos, buf.ep_final[rows, slot]))
-    ep_end = buf.ep_end.at[rows, slot].set(jnp.where(done, buf.col, buf.ep_end[rows, slot]))
+    ep_status = setv(buf.ep_status, slot, jnp.where(done, status, get(buf.ep_status, slot)))
+    ep_final = setv(buf.ep_final, slot, jnp.where(done[:, None], final_pos, get(buf.ep_final, slot)))
+    ep_end = setv(buf.ep_end, slot, jnp.where(done, buf.col, get(buf.ep_end, slot)))
     new_ep = buf.cur_ep + done.astype(jnp.int32)
     nslot = new_ep % C
     # Open the next episode's slot (a no-op rewrite of the current slot for copies still running).
-    ep_id = buf.ep_id.at[rows, nslot].set(new_ep)
-    ep_start = buf.ep_start.at[rows, nslot].set(jnp.where(done[:, None], next_start, buf.ep_start[rows, nslot]))
-    ep_status = ep_status.at[rows, nslot].set(jnp.where(done, RUNNING, ep_status[rows, nslot]))
+    ep_id = setv(buf.ep_id, nslot, new_ep)
+    ep_start = setv(buf.ep_start, nslot, jnp.where(done[:, None], next_start, get(buf.ep_start, nslot)))
+    ep_status = setv(ep_status, nslot, jnp.where(done, RUNNING, get(ep_status, nslot)))
     return buf.replace(
         obs=put(buf.obs, obs), action=put(buf.action, action), reward=put(buf.reward, reward),
         next_obs=put(buf.next_obs, next_obs), terminal=put(buf.terminal, terminal),

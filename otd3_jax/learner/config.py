@@ -77,8 +77,7 @@ class CurriculumConfig:
     """Static -> crowded curriculum counted in episodes, as in the paper (5000 then 7000)."""
 
     enabled: bool = False
-    first: str = "train-static"
-    second: str = "train-crowded"
+    first: str = "train-static"  # The second stage is `scenario`.
     first_episodes: int = 5000  # Episodes (all copies) spent in `first`.
 
 

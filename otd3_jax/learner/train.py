@@ -47,7 +47,7 @@ class TrainState:
 
 
 METRICS = ("reward", "goals", "static_collisions", "ped_collisions", "timeouts", "episodes", "overrides",
-           "critic_loss", "actor_loss", "q", "relabelled", "loss_count", "actor_count", "steps")
+           "critic_loss", "actor_loss", "q", "relabelled", "loss_count", "actor_count", "steps", "transitions")
 
 
 class Trainer(NamedTuple):
@@ -58,19 +58,62 @@ class Trainer(NamedTuple):
     chunk: Callable  # TrainState -> (TrainState, metrics dict of sums)
     evaluate: Callable  # (params, key) -> metrics dict
     policy: Callable  # (params, obs) -> action, deterministic
+    update: Callable  # (TrainState, key) -> (TrainState, metrics): one gradient update
     stages: tuple  # ScenarioData per curriculum stage
+    mesh: Any  # jax.sharding.Mesh over the 'data' axis, or None on one device
+    state_sharding: Callable  # TrainState -> pytree of NamedSharding (None without a mesh)
+
+
+def data_mesh(num_envs: int, devices=None):
+    """A 1-D 'data' mesh over all local devices (None for one device); num_envs must divide."""
+    devices = jax.local_devices() if devices is None else devices
+    if len(devices) <= 1:
+        return None
+    if num_envs % len(devices):
+        raise ValueError(f"num_envs={num_envs} must be divisible by the number of devices ({len(devices)})")
+    return jax.sharding.Mesh(devices, ("data",))
+
+
+def _state_sharding(mesh, ts: "TrainState"):
+    """Env copies and the buffer's copy axis sharded over 'data'; everything else replicated."""
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    rep = NamedSharding(mesh, P())
+    shard = NamedSharding(mesh, P("data"))
+    by_ndim = lambda t: jax.tree.map(lambda x: shard if x.ndim >= 1 else rep, t)  # noqa: E731
+    return ts.replace(
+        params=jax.tree.map(lambda _: rep, ts.params), target=jax.tree.map(lambda _: rep, ts.target),
+        opt=jax.tree.map(lambda _: rep, ts.opt), buffer=by_ndim(ts.buffer), env_state=by_ndim(ts.env_state),
+        key=rep, env_steps=rep, updates=rep, episodes=rep, stage=rep)
 
 
 def build_env(cfg: TrainConfig, scenario: str):
-    """The env for a scenario, padded to share one compiled program with all presets."""
-    return E.make(scenario, **env_kwargs(cfg))
+    """The env for a scenario, padded to fit every scenario the run uses (training, curriculum,
+    evaluation), so that switching between them never recompiles."""
+    used = {cfg.scenario, cfg.eval_scenario or cfg.scenario}
+    if cfg.curriculum.enabled:
+        used.add(cfg.curriculum.first)
+    return E.make(scenario, share_with=tuple(sorted(used)), **env_kwargs(cfg))
 
 
-def make_trainer(cfg: TrainConfig) -> Trainer:
-    """Build the pure pieces of training for a validated config (nothing is compiled here)."""
+def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Trainer:
+    """Build the pure pieces of training for a validated config (nothing is compiled here).
+
+    With a `mesh` (see `data_mesh`), env copies and the buffer are sharded over its 'data' axis:
+    each device samples its share of every batch from its own buffer shard (`shard_map`), and the
+    loss's batch mean makes XLA all-reduce the gradients; parameters stay replicated.
+    `env` / `eval_env` may be any brax `Env` (default: ours, built from the config's scenarios);
+    the curriculum and hindsight relabelling need ours.
+    """
     cfg = validate(cfg)
-    env = build_env(cfg, cfg.scenario)
-    eval_env = build_env(cfg, cfg.eval_scenario or cfg.scenario)
+    ndev = 1 if mesh is None else mesh.devices.size
+    if cfg.num_envs % ndev or cfg.learner.batch_size % ndev:
+        raise ValueError(f"num_envs={cfg.num_envs} and learner.batch_size={cfg.learner.batch_size} must be "
+                         f"divisible by the number of devices ({ndev})")
+    env = build_env(cfg, cfg.scenario) if env is None else env
+    eval_env = (build_env(cfg, cfg.eval_scenario or cfg.scenario) if eval_env is None and hasattr(env, "scenario")
+                else (eval_env or env))
+    ours = hasattr(env, "reset_with")
     N, D, A = cfg.num_envs, env.observation_size, env.action_size
     lc = cfg.learner
     is_dqn = cfg.algo == "dqn"
@@ -79,10 +122,10 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
         raise ValueError(f"her.strategy={cfg.her.strategy!r} needs an env with goal functions")
     fns = GoalFns(env.achieved_goal, env.relabel, env.relabel_transition) if her else None
     columns = B.columns_for(cfg.buffer_size, N)
-    if cfg.curriculum.enabled:
+    if cfg.curriculum.enabled and ours:
         stages = (to_data(get_spec(cfg.curriculum.first), env.params), env.scenario)
     else:
-        stages = (env.scenario,)
+        stages = (env.scenario,) if ours else (None,)
 
     # NETWORKS AND OPTIMIZERS
     hidden = tuple(lc.hidden)
@@ -115,6 +158,8 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
         return p, p, {"actor": a_tx.init(p["actor"]), "critic": c_tx.init(p["critic"])}
 
     def reset_envs(key, scenario):
+        if not ours:
+            return jax.vmap(env.reset)(jax.random.split(key, N))
         return jax.vmap(lambda k: env.reset_with(k, scenario))(jax.random.split(key, N))
 
     def init(key) -> TrainState:
@@ -127,11 +172,25 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
                           env_steps=z, updates=z, episodes=z, stage=z)
 
     # UPDATES
-    def sample(buf, key):
+    def sample_local(buf, key, batch_size):
         k_i, k_h = jax.random.split(key)
-        rows, cols = B.sample_indices(buf, k_i, lc.batch_size)
+        rows, cols = B.sample_indices(buf, k_i, batch_size)
         batch = B.gather(buf, rows, cols)
         return relabel_batch(buf, rows, cols, batch, k_h, her or "none", cfg.her.k, fns, lc.reward_scale)
+
+    if mesh is None:
+        def sample(buf, key):
+            return sample_local(buf, key, lc.batch_size)
+    else:
+        from jax.sharding import PartitionSpec as P
+
+        def sample(buf, key):
+            specs = jax.tree.map(lambda x: P("data") if x.ndim >= 1 else P(), buf)
+
+            def local(b, k):  # One device: its buffer shard, its share of the batch.
+                return sample_local(b, jax.random.fold_in(k, jax.lax.axis_index("data")), lc.batch_size // ndev)
+
+            return jax.shard_map(local, mesh=mesh, in_specs=(specs, P()), out_specs=P("data"))(buf, key)
 
     def td3_update(ts: TrainState, key) -> tuple[TrainState, dict]:
         k_b, k_n = jax.random.split(key)
@@ -237,6 +296,7 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
         m["episodes"] = jnp.sum(nxt.done)
         m["reward"] = jnp.mean(nxt.reward)
         m["steps"] = jnp.float32(1.0)
+        m["transitions"] = jnp.float32(N)
         return ts, {**m, **lm}
 
     def advance_curriculum(ts: TrainState) -> TrainState:
@@ -256,16 +316,15 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
         m = {k: jnp.sum(v) for k, v in m.items()}
         return advance_curriculum(ts), m
 
-    eval_scenario = eval_env.scenario
-
     def evaluate(params, key) -> dict:
         """Deterministic policy, `eval_envs` copies, `eval_steps` steps on the eval scenario."""
-        st = jax.vmap(lambda k: eval_env.reset_with(k, eval_scenario))(jax.random.split(key, cfg.eval_envs))
+        st = jax.vmap(eval_env.reset)(jax.random.split(key, cfg.eval_envs))
 
         def body(st, _):
             st = jax.vmap(eval_env.step)(st, policy(params, st.obs))
-            keys = ("goals", "static_collisions", "ped_collisions", "timeouts", "episodes")
-            return st, {**{k: jnp.sum(st.metrics[k]) for k in keys}, "reward": jnp.mean(st.reward)}
+            keys = ("goals", "static_collisions", "ped_collisions", "timeouts")
+            m = {k: jnp.sum(st.metrics.get(k, jnp.zeros_like(st.reward))) for k in keys}
+            return st, {**m, "episodes": jnp.sum(st.done), "reward": jnp.mean(st.reward)}
 
         _, m = jax.lax.scan(body, st, None, length=cfg.eval_steps)
         m = {k: jnp.sum(v) for k, v in m.items()}
@@ -275,7 +334,10 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
                     timeout_rate=m["timeouts"] / ended, goals=m["goals"], episodes=m["episodes"],
                     avg_reward=m["reward"] / cfg.eval_steps)
 
-    return Trainer(cfg, env, eval_env, init, chunk, evaluate, policy, stages)
+    def state_sharding(ts):
+        return None if mesh is None else _state_sharding(mesh, ts)
+
+    return Trainer(cfg, env, eval_env, init, chunk, evaluate, policy, update, stages, mesh, state_sharding)
 
 
 def num_chunks(cfg: TrainConfig) -> int:
@@ -316,7 +378,7 @@ def summarize(m: dict) -> dict:
         "training/timeout_rate": get("timeouts") / ended,
         "training/goals_per_life": get("goals") / lives,
         "training/episodes": get("episodes"),
-        "training/override_rate": get("overrides") / max(get("steps"), 1.0),
+        "training/override_rate": get("overrides") / max(get("transitions"), 1.0),
         "training/critic_loss": get("critic_loss") / lc,
         "training/actor_loss": get("actor_loss") / ac,
         "training/q": get("q") / lc,

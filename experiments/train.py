@@ -1,0 +1,45 @@
+"""Train O-TD3, TD3 or DQN: `python -m experiments.train [key=value ...]` (Hydra-style overrides).
+
+    python -m experiments.train                          # O-TD3 preset, CPU-sized default
+    python -m experiments.train algo=td3 seed=1 num_envs=512 total_steps=2000000
+    python -m experiments.train learner.batch_size=256 env.num_beams=180 run_dir=runs/mine
+    python -m experiments.train resume=runs/mine         # continue a run exactly
+
+Top-level keys: algo scenario eval_scenario seed num_seeds num_envs total_steps buffer_size
+learning_starts chunk_steps eval_every eval_envs eval_steps checkpoint_every checkpoint_buffer
+run_dir resume progress; nested groups: env.* learner.* her.* curriculum.* (see
+otd3_jax/learner/config.py for every key with its meaning). An unknown key or a bad value is an
+error before anything compiles.
+"""
+
+from __future__ import annotations
+
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        print(__doc__)
+        return 0
+    from otd3_jax.learner.config import parse_overrides
+
+    try:
+        cfg = parse_overrides(argv)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    from otd3_jax.learner.run import NonFiniteError, run
+
+    try:
+        run(cfg)
+    except NonFiniteError:
+        return 1
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,234 @@
+"""The training loop end to end on tiny settings: cadence, relabelling, resume, NaN, devices, smoke."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from otd3_jax.learner import buffer as B
+from otd3_jax.learner import train as T
+from otd3_jax.learner.config import parse_overrides
+from otd3_jax.learner.run import NonFiniteError, latest_checkpoint, run
+
+TINY = ["num_envs=16", "chunk_steps=10", "env.num_beams=36", "env.obs_bins=12", "learner.hidden=[32,32]",
+        "learner.batch_size=32", "buffer_size=2048", "learning_starts=160", "eval_envs=4", "eval_steps=10",
+        "progress=false", "curriculum.enabled=false"]
+
+
+def tiny(*extra: str):
+    return parse_overrides([*TINY, *extra])
+
+
+def _filled(tr, steps: int = 2):
+    """A TrainState after `steps` chunks (the buffer holds real transitions)."""
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    chunk = jax.jit(tr.chunk)
+    for _ in range(steps):
+        ts, _ = chunk(ts)
+    return ts
+
+
+@pytest.fixture(scope="module")
+def td3_trainer():
+    return T.make_trainer(tiny("algo=td3", "learning_starts=100000"))  # Only collect; update by hand.
+
+
+def test_delayed_actor_and_target_updates(td3_trainer):
+    tr = td3_trainer
+    ts = _filled(tr)
+    upd = jax.jit(tr.update)
+    leaf = lambda t: np.asarray(jax.tree.leaves(t)[0])  # noqa: E731
+    seen = []
+    for i in range(4):
+        new, m = upd(ts, jax.random.PRNGKey(i))
+        critic_moved = not np.array_equal(leaf(new.params["critic"]), leaf(ts.params["critic"]))
+        actor_moved = not np.array_equal(leaf(new.params["actor"]), leaf(ts.params["actor"]))
+        target_moved = not np.array_equal(leaf(new.target["critic"]), leaf(ts.target["critic"]))
+        seen.append((critic_moved, actor_moved, target_moved, float(m["actor_count"])))
+        ts = new
+    # Critic every update; actor and targets together on every 2nd (policy_delay = 2).
+    assert seen == [(True, False, False, 0.0), (True, True, True, 1.0)] * 2
+    assert int(ts.updates) == 4
+
+
+def test_time_outs_are_stored_as_non_terminal():
+    tr = T.make_trainer(tiny("algo=td3", "learning_starts=100000", "env.episode_time=2.0"))  # 8 actions.
+    ts = _filled(tr, steps=2)
+    buf = ts.buffer
+    written = int(buf.col)
+    # With 8-action episodes, every copy timed out at columns 7 and 15 unless it collided or arrived.
+    trunc_cols = [7, 15]
+    term = np.asarray(buf.terminal[:, :written])
+    rew = np.asarray(buf.reward[:, :written])
+    for c in trunc_cols:
+        timed_out = (rew[:, c] > -2000) & (rew[:, c] < 2000)
+        assert timed_out.any()
+        assert not term[timed_out, c].any()
+    assert np.array_equal(term, np.abs(rew) > 2000)  # Terminal exactly on arrivals and collisions.
+
+
+def test_hindsight_final_relabels_goal_reward_and_arrival():
+    tr = T.make_trainer(tiny("algo=otd3", "env.safety_filter=false", "learning_starts=100000",
+                             "her.strategy=final", "env.episode_time=5.0"))
+    ts = _filled(tr, steps=4)
+    buf, env = ts.buffer, tr.env
+    rows, cols = B.sample_indices(buf, jax.random.PRNGKey(3), 512)
+    batch = B.gather(buf, rows, cols)
+    from otd3_jax.learner.relabel import GoalFns, relabel_batch
+
+    fns = GoalFns(env.achieved_goal, env.relabel, env.relabel_transition)
+    out = relabel_batch(buf, rows, cols, batch, jax.random.PRNGKey(4), "final", 1, fns, 1.0)
+    use = np.asarray(out["relabelled"])
+    assert use.any() and not use.all()
+    rows, cols = np.asarray(rows), np.asarray(cols)
+    slot = np.asarray(buf.episode)[rows, cols] % buf.columns
+    goal = np.asarray(buf.ep_final)[rows, slot]
+    lay = env.layout
+    # The goal block of both observations encodes the episode's final achieved position.
+    g_obs = np.asarray(env.relabel(batch["obs"], goal))
+    np.testing.assert_allclose(np.asarray(out["obs"])[use], g_obs[use], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(out["obs"])[use][:, lay.goal_block][:, :2] * 10.0, goal[use], atol=1e-4)
+    # Only failed episodes are relabelled.
+    status = np.asarray(buf.ep_status)[rows, slot]
+    assert (status[use] == B.FAILED).all()
+    # Reward and terminal recomputed by the env for the new goal (d0 from the episode start).
+    d0 = np.linalg.norm(goal - np.asarray(buf.ep_start)[rows, slot], axis=-1)
+    r, term = env.relabel_transition(batch["next_obs"], jnp.asarray(goal), jnp.asarray(d0))
+    np.testing.assert_allclose(np.asarray(out["reward"])[use], np.asarray(r)[use], rtol=1e-5, atol=1e-4)
+    np.testing.assert_array_equal(np.asarray(out["terminal"])[use], np.asarray(term)[use])
+    # The last step of a relabelled time-out episode reaches its new goal: +2500 and terminal.
+    last = use & (cols == np.asarray(buf.ep_end)[rows, slot] % buf.columns) & (np.asarray(batch["reward"]) > -2000)
+    if last.any():
+        assert (np.asarray(out["reward"])[last] == 2500.0).all() and np.asarray(out["terminal"])[last].all()
+    # Non-relabelled rows are the originals.
+    np.testing.assert_array_equal(np.asarray(out["obs"])[~use], np.asarray(batch["obs"])[~use])
+
+
+def test_resume_continues_exactly(tmp_path):
+    args = ["algo=td3", "learning_starts=160", "checkpoint_every=1", "eval_every=0"]
+    full = run(tiny(*args, "total_steps=640", f"run_dir={tmp_path / 'full'}"), log=lambda s: None)
+    run(tiny(*args, "total_steps=320", f"run_dir={tmp_path / 'part'}"), log=lambda s: None)
+    resumed = run(tiny(*args, "total_steps=640", f"resume={tmp_path / 'part'}"), log=lambda s: None)
+    a, b = full["state"], resumed["state"]
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    np.testing.assert_array_equal(np.asarray(a.env_state.obs), np.asarray(b.env_state.obs))
+    rows = [json.loads(line) for line in open(tmp_path / "part" / "metrics.jsonl")]
+    assert [r["chunk"] for r in rows] == [0, 1, 2, 3]
+
+
+def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path, capsys):
+    # Learning starts in chunk 1; a huge reward scale overflows the critic loss to inf/NaN there.
+    cfg = tiny("algo=td3", "learning_starts=320", "learner.reward_scale=1e30", "checkpoint_every=1",
+               "eval_every=0", "total_steps=640", f"run_dir={tmp_path}")
+    msgs = []
+    with pytest.raises(NonFiniteError):
+        run(cfg, log=msgs.append)
+    mark = latest_checkpoint(str(tmp_path))
+    assert mark is not None and mark["chunk"] == 0
+    assert os.path.isdir(os.path.join(mark["path"], "state"))
+    assert any("non-finite" in m and "Last good checkpoint" in m for m in msgs)
+
+
+def test_bad_overrides_fail_before_compiling():
+    for bad, word in [("nope=1", "nope"), ("learner.batch_size=-4", "batch_size"), ("algo=ppo", "ppo"),
+                      ("learner.discount=1.5", "discount"), ("num_envs=abc", "num_envs"), ("scenario", "key=value"),
+                      ("her.strategy=all", "strategy")]:
+        with pytest.raises(ValueError, match=word):
+            parse_overrides([bad])
+    with pytest.raises(ValueError, match="unknown scenario"):
+        T.make_trainer(tiny("scenario=nowhere"))
+
+
+@pytest.mark.parametrize("algo", ["otd3", "td3", "dqn"])
+def test_smoke_train_improves_over_untrained_policy(algo, tmp_path):
+    """Each preset, a few thousand transitions in an open arena: eval return beats the untrained one."""
+    yaml = tmp_path / "open.yaml"
+    yaml.write_text("arena: [5.0, 5.0]\n")
+    cfg = tiny(f"algo={algo}", f"scenario={yaml}", "num_envs=32", "total_steps=9600", "learning_starts=960",
+               "learner.batch_size=128", "eval_envs=16", "eval_steps=40", "env.episode_time=10.0",
+               "learner.updates_per_step=2", "learner.eps_decay_steps=4000", "chunk_steps=30")
+    tr = T.make_trainer(cfg)
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    ev = jax.jit(tr.evaluate)
+    before = float(ev(ts.params, jax.random.PRNGKey(1))["avg_reward"])
+    chunk = jax.jit(tr.chunk, donate_argnums=0)
+    for _ in range(T.num_chunks(cfg)):
+        ts, _ = chunk(ts)
+    after = float(ev(ts.params, jax.random.PRNGKey(1))["avg_reward"])
+    assert after > before + 1.0, (before, after)
+
+
+class PointEnv:
+    """A brax Env that is not ours: a 2-D point pushed towards the origin, 10-step time limit."""
+
+    def __init__(self):
+        from otd3_jax._quiet import State
+
+        self._State = State
+
+    observation_size = 2
+    action_size = 2
+    backend = "test"
+
+    def reset(self, rng):
+        pos = jax.random.uniform(rng, (2,), minval=-1.0, maxval=1.0)
+        z = jnp.zeros(())
+        return self._State(pipeline_state={"pos": pos, "t": jnp.zeros((), jnp.int32), "key": rng}, obs=pos,
+                           reward=z, done=z, metrics={}, info={"truncation": z})
+
+    def step(self, state, action):
+        ps = state.pipeline_state
+        pos = jnp.clip(ps["pos"] + 0.2 * action, -2.0, 2.0)
+        t = ps["t"] + 1
+        trunc = t >= 10
+        key, sub = jax.random.split(ps["key"])
+        fresh = jax.random.uniform(sub, (2,), minval=-1.0, maxval=1.0)
+        nxt = jnp.where(trunc, fresh, pos)
+        f = trunc.astype(jnp.float32)
+        return state.replace(pipeline_state={"pos": nxt, "t": jnp.where(trunc, 0, t), "key": key}, obs=nxt,
+                             reward=-jnp.linalg.norm(pos), done=f, info={"truncation": f, "last_obs": pos})
+
+
+def test_trains_any_brax_env():
+    env = PointEnv()
+    cfg = tiny("algo=td3", "num_envs=16", "total_steps=4800", "learning_starts=320", "learner.batch_size=64",
+               "eval_envs=16", "eval_steps=10")
+    tr = T.make_trainer(cfg, env=env, eval_env=env)
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    ev = jax.jit(tr.evaluate)
+    before = float(ev(ts.params, jax.random.PRNGKey(1))["avg_reward"])
+    chunk = jax.jit(tr.chunk)
+    for _ in range(T.num_chunks(cfg)):
+        ts, _ = chunk(ts)
+    assert not np.asarray(ts.buffer.terminal).any()  # Only time-outs: never terminal.
+    after = float(ev(ts.params, jax.random.PRNGKey(1))["avg_reward"])
+    assert after > before + 0.1, (before, after)
+
+
+def test_four_simulated_devices_train(tmp_path):
+    code = textwrap.dedent(f"""
+        import os
+        os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+        import jax
+        assert len(jax.devices()) == 4
+        from otd3_jax.learner.config import parse_overrides
+        from otd3_jax.learner.run import run
+        cfg = parse_overrides({TINY!r} + ["algo=td3", "total_steps=480", "learning_starts=160",
+                                            "run_dir={tmp_path}", "eval_every=0"])
+        out = run(cfg, log=lambda s: None)
+        ts = out["state"]
+        assert ts.buffer.obs.sharding.spec[0] == "data", ts.buffer.obs.sharding
+        assert int(ts.updates) > 0
+        print("OK", int(ts.updates))
+    """)
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "OK" in res.stdout
