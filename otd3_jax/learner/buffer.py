@@ -27,6 +27,7 @@ class Buffer:
     reward: jax.Array  # (N, C)
     next_obs: jax.Array  # (N, C, D) the true next observation (pre-reset).
     terminal: jax.Array  # (N, C) bool: arrival or collision (time-outs are not terminal).
+    overridden: jax.Array  # (N, C) bool: the safety filter replaced the action (D6).
     episode: jax.Array  # (N, C) int32 episode id of each row.
     col: jax.Array  # () int32 total columns written (the next column is col % C).
     # Episode table, slot = episode id % C.
@@ -57,7 +58,7 @@ def init(num_envs: int, columns: int, obs_dim: int, act_dim: int, start_pos: jax
     f = jnp.float32
     return Buffer(
         obs=jnp.zeros((N, C, obs_dim), f), action=jnp.zeros((N, C, act_dim), f), reward=jnp.zeros((N, C), f),
-        next_obs=jnp.zeros((N, C, obs_dim), f), terminal=jnp.zeros((N, C), bool),
+        next_obs=jnp.zeros((N, C, obs_dim), f), terminal=jnp.zeros((N, C), bool), overridden=jnp.zeros((N, C), bool),
         episode=jnp.full((N, C), -1, jnp.int32), col=jnp.zeros((), jnp.int32),
         ep_id=jnp.full((N, C), -1, jnp.int32).at[:, 0].set(0), ep_start=jnp.zeros((N, C, 2), f).at[:, 0].set(start_pos),
         ep_final=jnp.zeros((N, C, 2), f), ep_end=jnp.zeros((N, C), jnp.int32),
@@ -70,14 +71,17 @@ def size(buf: Buffer) -> jax.Array:
     return jnp.minimum(buf.col, buf.columns) * buf.num_envs
 
 
-def insert(buf: Buffer, obs, action, reward, next_obs, terminal, done, succeeded, final_pos, next_start) -> Buffer:
+def insert(buf: Buffer, obs, action, reward, next_obs, terminal, done, succeeded, final_pos, next_start,
+           overridden=None) -> Buffer:
     """Write one transition per copy (one column) and close the episodes that ended.
 
     Args:
       obs, next_obs: (N, D); action: (N, A); reward, terminal, done, succeeded: (N,).
       final_pos: (N, 2) the position to relabel with if this step ends the episode.
       next_start: (N, 2) where the next episode starts (used when done).
+      overridden: (N,) safety-filter flags (default: none).
     """
+    overridden = jnp.zeros_like(done) if overridden is None else overridden
     C = buf.columns
     c = buf.col % C
     put = lambda arr, v: jax.lax.dynamic_update_index_in_dim(arr, v.astype(arr.dtype), c, 1)  # noqa: E731
@@ -99,7 +103,7 @@ def insert(buf: Buffer, obs, action, reward, next_obs, terminal, done, succeeded
     return buf.replace(
         obs=put(buf.obs, obs), action=put(buf.action, action), reward=put(buf.reward, reward),
         next_obs=put(buf.next_obs, next_obs), terminal=put(buf.terminal, terminal),
-        episode=put(buf.episode, buf.cur_ep), col=buf.col + 1,
+        overridden=put(buf.overridden, overridden), episode=put(buf.episode, buf.cur_ep), col=buf.col + 1,
         ep_id=ep_id, ep_start=ep_start, ep_final=ep_final, ep_end=ep_end, ep_status=ep_status, cur_ep=new_ep,
     )
 
@@ -115,4 +119,5 @@ def sample_indices(buf: Buffer, key: jax.Array, batch: int) -> tuple[jax.Array, 
 def gather(buf: Buffer, rows: jax.Array, cols: jax.Array) -> dict[str, jax.Array]:
     """The transitions at (rows, cols), as a dict of (B, ...) arrays."""
     return dict(obs=buf.obs[rows, cols], action=buf.action[rows, cols], reward=buf.reward[rows, cols],
-                next_obs=buf.next_obs[rows, cols], terminal=buf.terminal[rows, cols])
+                next_obs=buf.next_obs[rows, cols], terminal=buf.terminal[rows, cols],
+                overridden=buf.overridden[rows, cols])

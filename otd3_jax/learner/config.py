@@ -9,6 +9,7 @@ compiles anything.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -52,6 +53,10 @@ class LearnerConfig:
     max_grad_norm: float = 10.0  # Global-norm gradient clipping.
     reward_scale: float = 0.01  # Rewards are multiplied by this before learning (returns of ±2500).
     updates_per_step: int = 2  # Gradient updates per vectorised env step.
+    # Safety-filter transitions (D6) are learned as the collision they prevented: this reward and
+    # terminal. Without it a filtered policy never sees a collision and learns to push against
+    # obstacles (measured: 70% of actions overridden, 0% success). None = learn them as executed.
+    override_reward: float | None = -2500.0
     # DQN only.
     dqn_lr: float = 3e-4
     dqn_levels: int = 3  # Discrete levels per action dimension: 3 -> {-1, 0, 1}^3 = 27 twists.
@@ -162,6 +167,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("learner.max_grad_norm", L.max_grad_norm > 0, "> 0", L.max_grad_norm)
     _check("learner.reward_scale", L.reward_scale > 0, "> 0", L.reward_scale)
     _check("learner.updates_per_step", L.updates_per_step >= 0, ">= 0", L.updates_per_step)
+    _check("learner.override_reward", L.override_reward is None or math.isfinite(L.override_reward), "finite or null",
+           L.override_reward)
     _check("learner.dqn_levels", L.dqn_levels >= 2, ">= 2", L.dqn_levels)
     _check("learner.eps_start", 0 <= L.eps_start <= 1, "in [0, 1]", L.eps_start)
     _check("learner.eps_end", 0 <= L.eps_end <= L.eps_start, f"in [0, eps_start={L.eps_start}]", L.eps_end)

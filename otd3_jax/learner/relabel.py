@@ -47,7 +47,7 @@ def relabel_batch(buf: B.Buffer, rows: jax.Array, cols: jax.Array, batch: dict, 
     n = rows.shape[0]
     none = jnp.zeros((n,), bool)
     if strategy not in ("final", "future"):
-        return dict(batch, reward=batch["reward"] * reward_scale, relabelled=none)
+        return dict(batch, reward=batch["reward"] * reward_scale, relabelled=none)  # overridden passes through
     C = buf.columns
     ep = buf.episode[rows, cols]
     slot = ep % C
@@ -73,6 +73,7 @@ def relabel_batch(buf: B.Buffer, rows: jax.Array, cols: jax.Array, batch: dict, 
         action=batch["action"],
         reward=jnp.where(use, r, batch["reward"]) * reward_scale,
         terminal=jnp.where(use, terminal, batch["terminal"]),
+        overridden=batch["overridden"],
         relabelled=use,
     )
     return out
