@@ -144,8 +144,10 @@ class NavEnv(Env):
             return (new_pose, new_peds, hit_static | (moving & hs), hit_ped | (moving & hp & ~hs), blocked | blk), None
 
         f = jnp.zeros((), bool)
-        (pose, peds, hit_static, hit_ped, blocked), _ = jax.lax.scan(
-            substep, (es.pose, es.peds, f, f, jnp.zeros(es.peds.mask.shape, bool)), None, length=p.substeps)
+        carry = (es.pose, es.peds, f, f, jnp.zeros(es.peds.mask.shape, bool))
+        for _ in range(p.substeps):  # Unrolled: lets XLA fuse across substeps (measured ~1.3x faster than a scan).
+            carry, _ = substep(carry, None)
+        pose, peds, hit_static, hit_ped, blocked = carry
         peds = pedestrians.renew_waypoints(peds, k_wp, es.scene, es.scenario, blocked, p.ped_radius)
         collided = hit_static | hit_ped
         twist = kinematics.body_to_world(body, pose[2])

@@ -18,10 +18,8 @@ import jax.numpy as jnp
 from otd3_jax.env import fastrand
 import numpy as np
 
+from otd3_jax.env.scene import materialize
 from otd3_jax.env.types import Pedestrians, Scene
-
-
-GROUP = 8
 
 
 def beam_angles(num_beams: int) -> np.ndarray:
@@ -40,19 +38,8 @@ def _ray_circles(ranges, cos_a, sin_a, to_robot, centers, radii, mask):
         t = b - jnp.sqrt(jnp.maximum(disc, 0.0))
         hit = (disc >= 0.0) & (b > 0.0)
         t = jnp.where(k <= 0.0, 0.0, jnp.where(hit, t, jnp.inf))  # Inside a disc: range 0.
-        ranges = _fold(ranges, jnp.where(mask[j], t, jnp.inf), j)
+        ranges = jnp.minimum(ranges, jnp.where(mask[j], t, jnp.inf))
     return ranges
-
-
-def _fold(ranges, t, j):
-    """ranges = min(ranges, t), cutting XLA's fusion every GROUP objects.
-
-    XLA's CPU fusion pass stops fusing a long min-chain of sqrt/div expressions at some size and
-    then materialises one (copies, beams) array per object; a barrier every few objects keeps
-    each group in one vectorised loop (measured ~5x faster at 30 objects).
-    """
-    ranges = jnp.minimum(ranges, t)
-    return jax.lax.optimization_barrier(ranges) if (j + 1) % GROUP == 0 else ranges
 
 
 def _ray_segments(ranges, cos_a, sin_a, to_robot, segs, mask):
@@ -72,7 +59,7 @@ def _ray_segments(ranges, cos_a, sin_a, to_robot, segs, mask):
         ad, su, st = denom * sgn, un * sgn, tn * sgn
         hit = (ad > 0.0) & (su >= 0.0) & (su <= ad) & (st >= 0.0)
         t = tn / jnp.where(hit, denom, 1.0)
-        ranges = _fold(ranges, jnp.where(hit & mask[j], t, jnp.inf), j)
+        ranges = jnp.minimum(ranges, jnp.where(hit & mask[j], t, jnp.inf))
     return ranges
 
 
@@ -105,13 +92,7 @@ def scan(
         raise ValueError(f"num_beams={num_beams}: must be >= 1")
     if not max_range > 0:
         raise ValueError(f"max_range={max_range}: must be > 0")
-    # Materialise the geometry first: otherwise XLA may fuse whatever produced it (respawn sampling,
-    # pedestrian motion) into the per-beam loop and recompute it for every beam (measured 8x slower).
-    geom = (scene.segments, scene.segment_mask, scene.circles, scene.circle_mask, position, heading)
-    if peds is not None:
-        geom = geom + (peds.pos, peds.mask)
-    geom = jax.lax.optimization_barrier(geom)
-    seg, seg_mask, circles, circle_mask, position, heading = geom[:6]
+    seg, seg_mask, circles, circle_mask = scene.segments, scene.segment_mask, scene.circles, scene.circle_mask
     ang = beam_angles(num_beams)
     cos_a = jnp.asarray(np.cos(ang), jnp.float32)
     sin_a = jnp.asarray(np.sin(ang), jnp.float32)
@@ -129,17 +110,12 @@ def scan(
         ranges = _ray_circles(ranges, cos_a, sin_a, to_robot, circles[:, :2], circles[:, 2], circle_mask)
         if peds is not None and peds.pos.shape[0] > 0:
             radii = jnp.full((peds.pos.shape[0],), ped_radius, jnp.float32)
-            ranges = _ray_circles(ranges, cos_a, sin_a, to_robot, geom[6], radii, geom[7])
+            ranges = _ray_circles(ranges, cos_a, sin_a, to_robot, peds.pos, radii, peds.mask)
         return jnp.minimum(ranges, max_range)
 
-    # The beam loop runs as the body of a while loop that runs exactly once but whose trip count XLA
-    # cannot see: a computation boundary it cannot fuse across. Otherwise, with several consumers
-    # of the scan (min, pooling, state), XLA duplicates the min-chain into each and materialises one
-    # (copies, beams) array per object for them to share (measured 8x slower); neither an
-    # optimization_barrier nor a length-1 scan (inlined by XLA) prevented that.
-    once = jnp.isfinite(heading)  # Always true for a real scan, but only known at run time.
-    ranges = jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros_like(c[0]), beams()),
-                                (once, jnp.zeros((num_beams,), jnp.float32)))[1]
+    # Computed once behind a fusion boundary: the scan has several consumers (min, pooling, state),
+    # see `scene.materialize` (measured 8x slower without it).
+    ranges = materialize(beams, heading)
     if noise_std > 0.0 and key is not None:
         noisy = ranges + noise_std * fastrand.normal(key, ranges.shape)
         ranges = jnp.where(ranges < max_range, jnp.clip(noisy, 0.0, max_range), ranges)

@@ -92,6 +92,22 @@ def make_scene(
     )
 
 
+def materialize(fn, probe: jax.Array):
+    """fn() computed once into memory, behind a boundary XLA cannot fuse across.
+
+    When a long fused expression (a min over objects of sqrt/div terms) has several consumers,
+    XLA's CPU fusion duplicates the cheap part into each consumer and writes every expensive term
+    to its own full-size array for them to share: measured 5-8x slower than computing it once.
+    `optimization_barrier` does not stop this (it is expanded before fusion) and a length-1 scan is
+    inlined, so `fn` runs as the body of a while loop whose single trip XLA cannot prove:
+    `probe > inf` is false for every value, NaN included, but only at run time.
+    """
+    first = jnp.ravel(probe)[0] if jnp.size(probe) else jnp.float32(0.0)
+    init = jax.tree.map(jnp.zeros_like, jax.eval_shape(fn))
+    return jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros((), bool), fn()),
+                              (~(first > jnp.inf), init))[1]
+
+
 # The queries below loop over objects in Python (unrolled at trace time) instead of broadcasting
 # (points, objects, 2) arrays: each object contributes a few elementwise ops on arrays shaped like
 # the query points, which XLA fuses into one vectorised loop. Broadcasting with a minor axis of 2 or
@@ -118,6 +134,10 @@ def static_clearance(scene: Scene, p: jax.Array) -> jax.Array:
 
 def static_clearance_xy(scene: Scene, px: jax.Array, py: jax.Array) -> jax.Array:
     """`static_clearance` for coordinates given as two equal-shaped arrays (the fast layout)."""
+    return materialize(lambda: _static_clearance_xy(scene, px, py), px)
+
+
+def _static_clearance_xy(scene: Scene, px: jax.Array, py: jax.Array) -> jax.Array:
     best = jnp.full(px.shape, FAR, jnp.float32)
     for j in range(scene.segments.shape[0]):
         d = point_segment_distance(px, py, scene.segments[j])
@@ -140,6 +160,10 @@ def ped_clearance(peds: Pedestrians, p: jax.Array, ped_radius: float) -> jax.Arr
 
 def ped_clearance_xy(peds: Pedestrians, px: jax.Array, py: jax.Array, ped_radius: float) -> jax.Array:
     """`ped_clearance` for coordinates given as two equal-shaped arrays."""
+    return materialize(lambda: _ped_clearance_xy(peds, px, py, ped_radius), px)
+
+
+def _ped_clearance_xy(peds: Pedestrians, px: jax.Array, py: jax.Array, ped_radius: float) -> jax.Array:
     best = jnp.full(px.shape, FAR, jnp.float32)
     for j in range(peds.pos.shape[0]):
         d = jnp.sqrt((px - peds.pos[j, 0]) ** 2 + (py - peds.pos[j, 1]) ** 2) - ped_radius
