@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import textwrap
 
 import jax
@@ -16,7 +17,12 @@ from otd3_jax.learner import train as T
 from otd3_jax.learner.config import parse_overrides
 from otd3_jax.learner.run import NonFiniteError, latest_checkpoint, run
 
-TINY = ["num_envs=16", "chunk_steps=10", "env.num_beams=36", "env.obs_bins=12", "learner.hidden=[32,32]",
+# An open 5 m arena (walls only, no pedestrians): a small program that compiles fast and learns fast.
+OPEN = os.path.join(tempfile.mkdtemp(prefix="otd3_open_"), "open.yaml")
+with open(OPEN, "w") as _f:
+    _f.write("arena: [5.0, 5.0]\n")
+
+TINY = [f"scenario={OPEN}", "num_envs=16", "chunk_steps=10", "env.num_beams=36", "env.obs_bins=12", "learner.hidden=[32,32]",
         "learner.batch_size=32", "buffer_size=2048", "learning_starts=160", "eval_envs=4", "eval_steps=10",
         "progress=false", "curriculum.enabled=false"]
 
@@ -74,8 +80,8 @@ def test_time_outs_are_stored_as_non_terminal():
 
 
 def test_hindsight_final_relabels_goal_reward_and_arrival():
-    tr = T.make_trainer(tiny("algo=otd3", "env.safety_filter=false", "learning_starts=100000",
-                             "her.strategy=final", "env.episode_time=5.0"))
+    tr = T.make_trainer(tiny("algo=otd3", "scenario=train-dynamic2", "env.safety_filter=false",
+                             "learning_starts=100000", "her.strategy=final", "env.episode_time=5.0"))
     ts = _filled(tr, steps=4)
     buf, env = ts.buffer, tr.env
     rows, cols = B.sample_indices(buf, jax.random.PRNGKey(3), 512)
@@ -142,18 +148,19 @@ def test_bad_overrides_fail_before_compiling():
                       ("her.strategy=all", "strategy")]:
         with pytest.raises(ValueError, match=word):
             parse_overrides([bad])
-    with pytest.raises(ValueError, match="unknown scenario"):
+    with pytest.raises(ValueError, match="nowhere"):
         T.make_trainer(tiny("scenario=nowhere"))
 
 
 @pytest.mark.parametrize("algo", ["otd3", "td3", "dqn"])
 def test_smoke_train_improves_over_untrained_policy(algo, tmp_path):
     """Each preset, a few thousand transitions in an open arena: eval return beats the untrained one."""
-    yaml = tmp_path / "open.yaml"
-    yaml.write_text("arena: [5.0, 5.0]\n")
-    cfg = tiny(f"algo={algo}", f"scenario={yaml}", "num_envs=32", "total_steps=9600", "learning_starts=960",
-               "learner.batch_size=128", "eval_envs=16", "eval_steps=40", "env.episode_time=10.0",
-               "learner.updates_per_step=2", "learner.eps_decay_steps=4000", "chunk_steps=30")
+    big = os.path.join(os.path.dirname(OPEN), "open10.yaml")  # Room to learn goal-seeking before walls.
+    with open(big, "w") as f:
+        f.write("arena: [10.0, 10.0]\n")
+    cfg = tiny(f"algo={algo}", f"scenario={big}", "num_envs=32", "total_steps=19200", "learning_starts=960",
+               "learner.batch_size=128", "eval_envs=32", "eval_steps=60", "env.episode_time=10.0",
+               "learner.updates_per_step=8", "learner.eps_decay_steps=8000", "chunk_steps=50")
     tr = T.make_trainer(cfg)
     ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
     ev = jax.jit(tr.evaluate)

@@ -33,6 +33,18 @@ def _checkpointer():
     return ocp.StandardCheckpointer()
 
 
+def _flat(tree) -> dict:
+    """Non-empty leaves by path (orbax refuses zero-size arrays, e.g. a scene with no boxes)."""
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return {jax.tree_util.keystr(k): v for k, v in leaves if v.size}
+
+
+def _unflat(flat: dict, template):
+    """Inverse of `_flat`: zero-size leaves come from `template`."""
+    paths, treedef = jax.tree_util.tree_flatten_with_path(template)
+    return jax.tree_util.tree_unflatten(treedef, [flat.get(jax.tree_util.keystr(k), v) for k, v in paths])
+
+
 def save_checkpoint(run_dir: str, chunk_idx: int, ts: T.TrainState, with_buffer: bool) -> str:
     """Save the whole state (buffer optional) and then mark it as the latest good checkpoint."""
     root = os.path.join(os.path.abspath(run_dir), "checkpoints")
@@ -40,9 +52,9 @@ def save_checkpoint(run_dir: str, chunk_idx: int, ts: T.TrainState, with_buffer:
     if os.path.exists(path):
         shutil.rmtree(path)
     ck = _checkpointer()
-    ck.save(os.path.join(path, "state"), ts.replace(buffer=None))
+    ck.save(os.path.join(path, "state"), _flat(ts.replace(buffer=None)))
     if with_buffer:
-        ck.save(os.path.join(path, "buffer"), ts.buffer)
+        ck.save(os.path.join(path, "buffer"), _flat(ts.buffer))
     ck.wait_until_finished()
     tmp = os.path.join(root, "latest.json.tmp")
     with open(tmp, "w") as f:
@@ -66,11 +78,12 @@ def restore_checkpoint(run_dir: str, template: T.TrainState) -> tuple[T.TrainSta
     if mark is None:
         raise ValueError(f"resume={run_dir!r}: no checkpoint found (expected {run_dir}/checkpoints/latest.json)")
     ck = _checkpointer()
-    abstract = lambda t: jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), t)  # noqa: E731
-    state = ck.restore(os.path.join(mark["path"], "state"), abstract(template.replace(buffer=None)))
+    abstract = lambda t: jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), _flat(t))  # noqa: E731
+    no_buf = template.replace(buffer=None)
+    state = _unflat(ck.restore(os.path.join(mark["path"], "state"), abstract(no_buf)), no_buf)
     buf = template.buffer
     if mark["buffer"]:
-        buf = ck.restore(os.path.join(mark["path"], "buffer"), abstract(template.buffer))
+        buf = _unflat(ck.restore(os.path.join(mark["path"], "buffer"), abstract(template.buffer)), template.buffer)
     return state.replace(buffer=buf), int(mark["chunk"])
 
 

@@ -1,0 +1,239 @@
+"""Training throughput, chunk compile time and replay-buffer cost against capacity.
+
+1. Training: for each `--num-envs` N, the `--algo` preset with otherwise default settings, learning
+   already started (`learning_starts=0`, curriculum off; with a small N, extra warm-up chunks until
+   the buffer holds one batch), `chunk_steps=K`. The chunk is jitted with the whole `TrainState`
+   donated (`donate_argnums=0`). The first call (compile + one chunk) is timed, then one more chunk;
+   their difference is printed as the compile time. Then `--repeats` chunks are timed with
+   `jax.block_until_ready` and the best is reported as env transitions/s (N * K per chunk) and
+   gradient updates/s (K * updates_per_step per chunk, each on a batch of `learner.batch_size`).
+2. Buffer: `buffer.init(E, columns, obs_dim, act_dim, start_pos)` at 10k, 100k (diagnostic) and 1M
+   capacity, marked full so that sampling spans every column. One jitted call runs `--buffer-iters`
+   iterations of {one `insert` (one column for all E copies, ~1% of them ending an episode) then
+   `sample_indices` + `gather` of `--batch` rows} under `lax.scan`, with the buffer donated. The best
+   of `--buffer-repeats` calls (after a warm-up call) gives microseconds per insert+sample; within
+   each repeat the capacities are timed in turn, so load from other processes hits them alike. The
+   ratio 1M/10k is the issue's figure (target: within 1.5x). Insert alone, sample alone, and
+   insert+sample as one jitted call per iteration (adds Python dispatch) are printed as diagnostics.
+   Donation is checked: the input buffer must be deleted after every call (no copy per call).
+
+    python -m experiments.bench_train --num-envs 1024 4096 --algo otd3 --chunk-steps 20 --repeats 3
+
+Timings are wall-clock on whatever JAX backend is default (CPU here). The last lines are
+`key=value`: `env_steps_per_s_<N>=`, `updates_per_s_<N>=` for each N, `chunk_compile_s=` (the largest
+over N), `buffer_us_10k=`, `buffer_us_1m=`, `buffer_ratio=`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+from otd3_jax.learner import buffer as B
+
+CAPACITIES = {"10k": 10_000, "100k": 100_000, "1m": 1_000_000}  # 100k: diagnostic only.
+
+
+def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
+    """(result, seconds) of `fn()` with every output array ready."""
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    return out, time.perf_counter() - t0
+
+
+def bench_training(algo: str, num_envs: int, chunk_steps: int, repeats: int, seed: int,
+                   extra: list[str]) -> dict[str, float]:
+    """Chunk compile time and best-of-`repeats` training throughput for one N (`extra`: more overrides)."""
+    from otd3_jax.learner.config import parse_overrides
+    from otd3_jax.learner.train import make_trainer
+
+    cfg = parse_overrides([f"algo={algo}", f"num_envs={num_envs}", "learning_starts=0",
+                           f"chunk_steps={chunk_steps}", "curriculum.enabled=false", *extra])
+    tr = make_trainer(cfg)
+    ts, init_s = _timed(lambda: jax.jit(tr.init)(jax.random.PRNGKey(seed)))
+    chunk = jax.jit(tr.chunk, donate_argnums=0)
+
+    (ts, _), first_s = _timed(lambda: chunk(ts))  # Compile + one chunk.
+    fills = 0
+    while int(B.size(ts.buffer)) < cfg.learner.batch_size and fills < 1000:  # Small N: fill one batch first.
+        ts, _ = jax.block_until_ready(chunk(ts))
+        fills += 1
+    old = ts.buffer.obs
+    (ts, _), second_s = _timed(lambda: chunk(ts))
+    donated = old.is_deleted()
+    best = float("inf")
+    u0, e0 = int(ts.updates), int(ts.env_steps)
+    for r in range(repeats):
+        (ts, _), dt = _timed(lambda: chunk(ts))
+        best = min(best, dt)
+        print(f"  N={num_envs} chunk {r}: {dt:.3f} s  ({num_envs * chunk_steps / dt:,.0f} env steps/s, "
+              f"{chunk_steps * cfg.learner.updates_per_step / dt:,.1f} updates/s)")
+    upd_per_chunk = (int(ts.updates) - u0) / repeats
+    steps_per_chunk = (int(ts.env_steps) - e0) / repeats
+    expected = chunk_steps * cfg.learner.updates_per_step
+    if upd_per_chunk != expected:  # Learning must be on for every step of a timed chunk.
+        print(f"  WARNING: {upd_per_chunk} updates per chunk, expected {expected}")
+    compile_s = first_s - second_s
+    print(f"  N={num_envs}: init (compile + run) {init_s:.2f} s, first chunk {first_s:.2f} s, "
+          f"next chunk {second_s:.3f} s "
+          f"-> chunk compile {compile_s:.2f} s; state donated={donated}; obs_dim={tr.env.observation_size} "
+          f"act_dim={tr.env.action_size} batch={cfg.learner.batch_size} updates_per_step="
+          f"{cfg.learner.updates_per_step} buffer_columns={ts.buffer.columns} fill_chunks={fills}")
+    return dict(env_steps_per_s=steps_per_chunk / best, updates_per_s=upd_per_chunk / best,
+                chunk_compile_s=compile_s, obs_dim=tr.env.observation_size)
+
+
+def _buffer_inputs(num_envs: int, obs_dim: int, act_dim: int, key: jax.Array) -> dict[str, jax.Array]:
+    """One transition per copy (fixed arrays; which copies end an episode varies per step)."""
+    k = jax.random.split(key, 5)
+    return dict(obs=jax.random.normal(k[0], (num_envs, obs_dim)), action=jax.random.uniform(k[1], (num_envs, act_dim)),
+                reward=jax.random.normal(k[2], (num_envs,)), next_obs=jax.random.normal(k[3], (num_envs, obs_dim)),
+                pos=jax.random.uniform(k[4], (num_envs, 2)))
+
+
+def _insert(buf: B.Buffer, x: dict[str, jax.Array]) -> B.Buffer:
+    """One insert: one column for every copy, about 1% of the copies ending an episode."""
+    done = (jnp.arange(buf.num_envs) + buf.col) % 97 == 0
+    return B.insert(buf, x["obs"], x["action"], x["reward"], x["next_obs"], done, done, done & (buf.col % 2 == 0),
+                    x["pos"], x["pos"])
+
+
+def _sample(buf: B.Buffer, key: jax.Array, batch: int) -> jax.Array:
+    """One `sample_indices` + `gather`; every gathered field feeds the checksum, so none is dead code."""
+    rows, cols = B.sample_indices(buf, key, batch)
+    return sum(jnp.sum(v.astype(jnp.float32)) for v in B.gather(buf, rows, cols).values())
+
+
+def _kernels(batch: int) -> dict[str, Callable]:
+    """(buffer, inputs, key) -> (buffer, checksum) for each timed operation."""
+    def both(buf, x, key):
+        buf = _insert(buf, x)
+        return buf, _sample(buf, key, batch)  # Sample after the write, as the trainer does.
+
+    return {"insert+sample": both, "insert": lambda buf, x, key: (_insert(buf, x), jnp.float32(0.0)),
+            "sample": lambda buf, x, key: (buf, _sample(buf, key, batch))}
+
+
+def _scanned(kernel: Callable, iters: int) -> Callable:
+    """A jitted call running `kernel` `iters` times under `lax.scan`, the buffer donated."""
+    def run(buf, x, key):
+        def body(carry, k):
+            buf, acc = carry
+            buf, s = kernel(buf, x, k)
+            return (buf, acc + s), None
+        (buf, acc), _ = jax.lax.scan(body, (buf, jnp.float32(0.0)), jax.random.split(key, iters))
+        return buf, acc
+
+    return jax.jit(run, donate_argnums=0)
+
+
+def bench_buffers(capacities: dict[str, int], num_envs: int, obs_dim: int, act_dim: int, batch: int, iters: int,
+                  repeats: int, seed: int) -> dict[str, dict[str, float]]:
+    """Microseconds per operation for each capacity, on full buffers (sampling spans every column).
+
+    Each kernel runs `iters` times under `lax.scan` in one jitted call with the buffer donated
+    (`_scanned`); `per_call` is insert+sample as one jitted call per iteration (adds Python dispatch).
+    After a warm-up (compile) call, the capacities are timed in turn within each repeat, so a burst of
+    load from other processes hits all of them alike; the best of `repeats` is reported.
+    """
+    key = jax.random.PRNGKey(seed)
+    x = _buffer_inputs(num_envs, obs_dim, act_dim, key)
+    kernels = _kernels(batch)
+    runners = {name: _scanned(k, iters) for name, k in kernels.items()}
+    single = jax.jit(kernels["insert+sample"], donate_argnums=0)
+    bufs: dict[str, B.Buffer] = {}
+    for cap_name, capacity in capacities.items():
+        columns = B.columns_for(capacity, num_envs)
+        buf = jax.jit(lambda p, c=columns: B.init(num_envs, c, obs_dim, act_dim, p))(x["pos"])
+        # Steady state: the buffer has wrapped, so sampling draws from the whole capacity.
+        buf = buf.replace(col=jnp.int32(columns))
+        for run in runners.values():  # Compile (and touch every page) before timing.
+            buf, _ = jax.block_until_ready(run(buf, x, key))
+        bufs[cap_name], _ = jax.block_until_ready(single(buf, x, key))
+
+    best = {c: {k: float("inf") for k in (*kernels, "per_call")} for c in capacities}
+    donated = {c: True for c in capacities}
+    for r in range(repeats):
+        k_r = jax.random.fold_in(key, 1 + r)
+        for c in capacities:
+            for name, run in runners.items():
+                old = bufs[c].obs
+                (bufs[c], _), dt = _timed(lambda: run(bufs[c], x, k_r))
+                donated[c] &= old.is_deleted()  # Donation applied: no copy of the buffer per call.
+                best[c][name] = min(best[c][name], dt / iters * 1e6)
+            buf = bufs[c]
+            t0 = time.perf_counter()
+            for i in range(iters):
+                buf, s = single(buf, x, jax.random.fold_in(k_r, i))
+            jax.block_until_ready((buf, s))
+            bufs[c] = buf
+            best[c]["per_call"] = min(best[c]["per_call"], (time.perf_counter() - t0) / iters * 1e6)
+    for c, capacity in capacities.items():
+        b = bufs[c]
+        nbytes = sum(a.nbytes for a in jax.tree.leaves(b))
+        print(f"  capacity {capacity:>9,} ({num_envs} copies x {b.columns} columns, {nbytes / 2**20:6,.0f} MiB): "
+              + ", ".join(f"{k} {v:7,.1f}" for k, v in best[c].items()) + f" us; donated={donated[c]}")
+    return best
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--num-envs", type=int, nargs="+", default=[1024, 4096], help="env copies to train with")
+    ap.add_argument("--algo", default="otd3", choices=("otd3", "td3", "dqn"), help="preset")
+    ap.add_argument("--chunk-steps", type=int, default=20, help="vectorised env steps per timed chunk")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs of each measurement; the best is reported")
+    ap.add_argument("--buffer-envs", type=int, default=1024, help="copies in the buffer benchmark")
+    ap.add_argument("--obs-dim", type=int, default=56, help="observation size in the buffer benchmark")
+    ap.add_argument("--act-dim", type=int, default=3, help="stored action size in the buffer benchmark")
+    ap.add_argument("--batch", type=int, default=1024, help="rows sampled per insert in the buffer benchmark")
+    ap.add_argument("--buffer-iters", type=int, default=200, help="insert+sample iterations per timed call")
+    ap.add_argument("--buffer-repeats", type=int, default=7,
+                    help="timed calls per buffer measurement (cheap; more repeats tame a noisy machine)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="more training overrides, e.g. learner.updates_per_step=0 (env-only baseline)")
+    ap.add_argument("--skip-train", action="store_true", help="only the buffer benchmark")
+    ap.add_argument("--skip-buffer", action="store_true", help="only the training benchmark")
+    args = ap.parse_args()
+    for name in ("chunk_steps", "repeats", "buffer_repeats", "buffer_envs", "obs_dim", "act_dim", "batch",
+                 "buffer_iters"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
+    if any(n < 1 for n in args.num_envs):
+        ap.error(f"--num-envs {args.num_envs}: every value must be >= 1")
+
+    t_start = time.perf_counter()
+    print(f"devices={jax.devices()} cores={os.cpu_count()} jax={jax.__version__}")
+    results: list[str] = []
+    if not args.skip_train:
+        print(f"TRAINING algo={args.algo} chunk_steps={args.chunk_steps} repeats={args.repeats}")
+        compile_s = []
+        for n in args.num_envs:
+            r = bench_training(args.algo, n, args.chunk_steps, args.repeats, args.seed, args.set)
+            results += [f"env_steps_per_s_{n}={r['env_steps_per_s']:.1f}",
+                        f"updates_per_s_{n}={r['updates_per_s']:.2f}"]
+            compile_s.append(r["chunk_compile_s"])
+            if r["obs_dim"] != args.obs_dim and not args.skip_buffer:
+                print(f"  note: the env's obs_dim is {r['obs_dim']}; the buffer benchmark uses {args.obs_dim}")
+        results.append(f"chunk_compile_s={max(compile_s):.2f}")
+    if not args.skip_buffer:
+        print(f"BUFFER copies={args.buffer_envs} obs_dim={args.obs_dim} act_dim={args.act_dim} batch={args.batch} "
+              f"iters={args.buffer_iters} repeats={args.buffer_repeats}")
+        r = bench_buffers(CAPACITIES, args.buffer_envs, args.obs_dim, args.act_dim, args.batch, args.buffer_iters,
+                          args.buffer_repeats, args.seed)
+        for a, b in (("1m", "10k"), ("1m", "100k")):
+            print(f"  ratio {a}/{b}: " + ", ".join(f"{k} {r[a][k] / r[b][k]:.2f}" for k in r[a]))
+        main_us = {name: r[name]["insert+sample"] for name in ("10k", "1m")}
+        results += [f"buffer_us_10k={main_us['10k']:.1f}", f"buffer_us_1m={main_us['1m']:.1f}",
+                    f"buffer_ratio={main_us['1m'] / main_us['10k']:.2f}"]
+    print(f"total_s={time.perf_counter() - t_start:.1f}")
+    print("\n".join(results))
+
+
+if __name__ == "__main__":
+    main()
