@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from otd3_jax.env import fastrand
 
-from otd3_jax.env.scene import inside_bounds, pick_best, static_clearance, static_clearance_xy
+from otd3_jax.env.scene import _static_clearance_xy, inside_bounds, pick_best, static_clearance, static_clearance_xy
 from otd3_jax.env.types import Pedestrians, Scene, ScenarioData
 
 WAYPOINT_REACHED = 0.3  # m
@@ -67,7 +67,7 @@ def preferred_velocity(peds: Pedestrians, key: jax.Array, scenario: ScenarioData
 def _static_repulsion(scene: Scene, p: jax.Array, ped_radius: float) -> jax.Array:
     """Social force (2,) from static geometry on one pedestrian at p (2,): minus the potential's gradient."""
     def potential(q):
-        d = static_clearance(scene, q) - ped_radius
+        d = _static_clearance_xy(scene, q[0], q[1]) - ped_radius  # Not materialized: its while loop has no VJP.
         return SF_A_OBS * SF_B_OBS * jnp.exp(-jnp.maximum(d, -0.5) / SF_B_OBS)
     return -jax.grad(potential)(p)
 
