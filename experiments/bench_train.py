@@ -63,7 +63,7 @@ def bench_training(algo: str, num_envs: int, chunk_steps: int, repeats: int, see
     while int(B.size(ts.buffer)) < cfg.learner.batch_size and fills < 1000:  # Small N: fill one batch first.
         ts, _ = jax.block_until_ready(chunk(ts))
         fills += 1
-    old = ts.buffer.obs
+    old = ts.buffer.data
     (ts, _), second_s = _timed(lambda: chunk(ts))
     donated = old.is_deleted()
     best = float("inf")
@@ -162,7 +162,7 @@ def bench_buffers(capacities: dict[str, int], num_envs: int, obs_dim: int, act_d
         k_r = jax.random.fold_in(key, 1 + r)
         for c in capacities:
             for name, run in runners.items():
-                old = bufs[c].obs
+                old = bufs[c].data
                 (bufs[c], _), dt = _timed(lambda: run(bufs[c], x, k_r))
                 donated[c] &= old.is_deleted()  # Donation applied: no copy of the buffer per call.
                 best[c][name] = min(best[c][name], dt / iters * 1e6)

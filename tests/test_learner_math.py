@@ -81,12 +81,18 @@ def test_buffer_wraps_around_and_keeps_the_newest_columns():
     for step in range(6):  # 6 columns into 4: columns 0, 1 now hold steps 4, 5.
         buf = ins(buf, step, n)
     assert int(buf.col) == 6 and int(B.size(buf)) == n * C
-    np.testing.assert_array_equal(np.asarray(buf.reward[0]), [4.0, 5.0, 2.0, 3.0])
-    np.testing.assert_array_equal(np.asarray(buf.next_obs[1, :, 0]), [4.5, 5.5, 2.5, 3.5])
+    v = B.view(buf)
+    np.testing.assert_array_equal(np.asarray(v["reward"][0]), [4.0, 5.0, 2.0, 3.0])
+    np.testing.assert_array_equal(np.asarray(v["next_obs"][1, :, 0]), [4.5, 5.5, 2.5, 3.5])
     rows, cols = B.sample_indices(buf, jax.random.PRNGKey(0), 1000)
     assert int(cols.max()) <= C - 1 and int(rows.max()) <= n - 1
     got = B.gather(buf, rows, cols)
-    np.testing.assert_array_equal(np.asarray(got["reward"]), np.asarray(buf.reward[rows, cols]))
+    np.testing.assert_array_equal(np.asarray(got["reward"]), np.asarray(v["reward"][rows, cols]))
+    for k in ("obs", "action", "reward", "next_obs", "terminal", "overridden"):  # Same fields as the view.
+        assert got[k].dtype == v[k].dtype and got[k].shape == (1000, *v[k].shape[2:]), k
+        np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(v[k][rows, cols]))
+    assert got["terminal"].dtype == bool and got["obs"].shape == (1000, 2) and got["action"].shape == (1000, 1)
+    np.testing.assert_array_equal(np.asarray(B.next_obs_at(buf, rows, cols)), np.asarray(got["next_obs"]))
 
 
 def test_buffer_samples_only_written_columns_before_full():
@@ -104,10 +110,15 @@ def test_buffer_episode_table_records_end_and_next_start():
     buf = _insert(buf, 1, n, done=jnp.array([True, False]), succeeded=jnp.array([False, False]))
     # Copy 0 closed episode 0 (failed, final = obs + 100, ended at column 1) and opened episode 1.
     assert int(buf.cur_ep[0]) == 1 and int(buf.cur_ep[1]) == 0
-    assert int(buf.ep_status[0, 0]) == B.FAILED and int(buf.ep_end[0, 0]) == 1
-    np.testing.assert_allclose(np.asarray(buf.ep_final[0, 0]), [101.0, 101.0])
-    np.testing.assert_allclose(np.asarray(buf.ep_start[0, 0]), [1.0, 1.0])
-    np.testing.assert_allclose(np.asarray(buf.ep_start[0, 1]), [201.0, 201.0])
-    assert int(buf.ep_status[0, 1]) == B.RUNNING and int(buf.ep_id[0, 1]) == 1
-    assert int(buf.ep_status[1, 0]) == B.RUNNING
-    np.testing.assert_array_equal(np.asarray(buf.episode[0, :3]), [0, 0, -1])
+    t = B.episode_table(buf)
+    assert int(t["status"][0, 0]) == B.FAILED and int(t["end"][0, 0]) == 1
+    np.testing.assert_allclose(np.asarray(t["final"][0, 0]), [101.0, 101.0])
+    np.testing.assert_allclose(np.asarray(t["start"][0, 0]), [1.0, 1.0])
+    np.testing.assert_allclose(np.asarray(t["start"][0, 1]), [201.0, 201.0])
+    assert int(t["status"][0, 1]) == B.RUNNING and int(t["id"][0, 1]) == 1
+    assert int(t["status"][1, 0]) == B.RUNNING
+    np.testing.assert_array_equal(np.asarray(B.view(buf)["episode"][0, :3]), [0, 0, -1])
+    info = B.episode_info(buf, jnp.array([0, 0, 1]), jnp.array([0, 1, 0]))  # Point reads agree with the table.
+    np.testing.assert_array_equal(np.asarray(info["id"]), [0, 1, 0])
+    np.testing.assert_array_equal(np.asarray(info["status"]), [B.FAILED, B.RUNNING, B.RUNNING])
+    np.testing.assert_array_equal(np.asarray(B.episode_at(buf, jnp.array([0, 0, 1]), jnp.array([1, 2, 1]))), [0, -1, 0])

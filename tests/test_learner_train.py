@@ -70,8 +70,9 @@ def test_time_outs_are_stored_as_non_terminal():
     written = int(buf.col)
     # With 8-action episodes, every copy timed out at columns 7 and 15 unless it collided or arrived.
     trunc_cols = [7, 15]
-    term = np.asarray(buf.terminal[:, :written])
-    rew = np.asarray(buf.reward[:, :written])
+    v = B.view(buf)
+    term = np.asarray(v["terminal"][:, :written])
+    rew = np.asarray(v["reward"][:, :written])
     for c in trunc_cols:
         timed_out = (rew[:, c] > -2000) & (rew[:, c] < 2000)
         assert timed_out.any()
@@ -93,23 +94,24 @@ def test_hindsight_final_relabels_goal_reward_and_arrival():
     use = np.asarray(out["relabelled"])
     assert use.any() and not use.all()
     rows, cols = np.asarray(rows), np.asarray(cols)
-    slot = np.asarray(buf.episode)[rows, cols] % buf.columns
-    goal = np.asarray(buf.ep_final)[rows, slot]
+    table = {k: np.asarray(x) for k, x in B.episode_table(buf).items()}
+    slot = np.asarray(B.view(buf)["episode"])[rows, cols] % buf.columns
+    goal = table["final"][rows, slot]
     lay = env.layout
     # The goal block of both observations encodes the episode's final achieved position.
     g_obs = np.asarray(env.relabel(batch["obs"], goal))
     np.testing.assert_allclose(np.asarray(out["obs"])[use], g_obs[use], atol=1e-5)
     np.testing.assert_allclose(np.asarray(out["obs"])[use][:, lay.goal_block][:, :2] * 10.0, goal[use], atol=1e-4)
     # Only failed episodes are relabelled.
-    status = np.asarray(buf.ep_status)[rows, slot]
+    status = table["status"][rows, slot]
     assert (status[use] == B.FAILED).all()
     # Reward and terminal recomputed by the env for the new goal (d0 from the episode start).
-    d0 = np.linalg.norm(goal - np.asarray(buf.ep_start)[rows, slot], axis=-1)
+    d0 = np.linalg.norm(goal - table["start"][rows, slot], axis=-1)
     r, term = env.relabel_transition(batch["next_obs"], jnp.asarray(goal), jnp.asarray(d0))
     np.testing.assert_allclose(np.asarray(out["reward"])[use], np.asarray(r)[use], rtol=1e-5, atol=1e-4)
     np.testing.assert_array_equal(np.asarray(out["terminal"])[use], np.asarray(term)[use])
     # The last step of a relabelled time-out episode reaches its new goal: +2500 and terminal.
-    last = use & (cols == np.asarray(buf.ep_end)[rows, slot] % buf.columns) & (np.asarray(batch["reward"]) > -2000)
+    last = use & (cols == table["end"][rows, slot] % buf.columns) & (np.asarray(batch["reward"]) > -2000)
     if last.any():
         assert (np.asarray(out["reward"])[last] == 2500.0).all() and np.asarray(out["terminal"])[last].all()
     # Non-relabelled rows are the originals.
@@ -188,7 +190,7 @@ class PointEnv:
         pos = jax.random.uniform(rng, (2,), minval=-1.0, maxval=1.0)
         z = jnp.zeros(())
         return self._State(pipeline_state={"pos": pos, "t": jnp.zeros((), jnp.int32), "key": rng}, obs=pos,
-                           reward=z, done=z, metrics={}, info={"truncation": z})
+                           reward=z, done=z, metrics={}, info={"truncation": z, "last_obs": pos})
 
     def step(self, state, action):
         ps = state.pipeline_state
@@ -214,7 +216,7 @@ def test_trains_any_brax_env():
     chunk = jax.jit(tr.chunk)
     for _ in range(T.num_chunks(cfg)):
         ts, _ = chunk(ts)
-    assert not np.asarray(ts.buffer.terminal).any()  # Only time-outs: never terminal.
+    assert not np.asarray(B.view(ts.buffer)["terminal"]).any()  # Only time-outs: never terminal.
     after = float(ev(ts.params, jax.random.PRNGKey(1))["avg_reward"])
     assert after > before + 0.1, (before, after)
 
@@ -231,7 +233,10 @@ def test_four_simulated_devices_train(tmp_path):
                                             "run_dir={tmp_path}", "eval_every=0"])
         out = run(cfg, log=lambda s: None)
         ts = out["state"]
-        assert ts.buffer.obs.sharding.spec[0] == "data", ts.buffer.obs.sharding
+        buf = ts.buffer  # Sharded on the copy axis: axis 1 of the packed fields.
+        for x in (buf.data, buf.episode, buf.table):
+            assert x.sharding.spec[1] == "data" and x.addressable_shards[0].data.shape[1] == buf.num_envs // 4, x.sharding
+        assert buf.cur_ep.sharding.spec[0] == "data", buf.cur_ep.sharding
         assert int(ts.updates) > 0
         print("OK", int(ts.updates))
     """)

@@ -49,23 +49,24 @@ def relabel_batch(buf: B.Buffer, rows: jax.Array, cols: jax.Array, batch: dict, 
     if strategy not in ("final", "future"):
         return dict(batch, reward=batch["reward"] * reward_scale, relabelled=none)  # overridden passes through
     C = buf.columns
-    ep = buf.episode[rows, cols]
+    ep = B.episode_at(buf, rows, cols)
     slot = ep % C
-    known = (buf.ep_id[rows, slot] == ep) & (ep >= 0)
-    status = buf.ep_status[rows, slot]
+    info = B.episode_info(buf, rows, slot)
+    known = (info["id"] == ep) & (ep >= 0)
+    status = info["status"]
     k_coin, k_future = jax.random.split(key)
     if strategy == "final":
         eligible = known & (status == B.FAILED)
-        goal = buf.ep_final[rows, slot]
+        goal = info["final"]
         share = 0.5
     else:
         eligible = known & (status != B.RUNNING)
-        span = (buf.ep_end[rows, slot] % C - cols) % C  # Later steps of the same episode.
+        span = (info["end"] % C - cols) % C  # Later steps of the same episode.
         off = jnp.floor(jax.random.uniform(k_future, (n,)) * (span + 1)).astype(jnp.int32)
-        goal = fns.achieved_goal(buf.next_obs[rows, (cols + off) % C])
+        goal = fns.achieved_goal(B.next_obs_at(buf, rows, (cols + off) % C))
         share = k / (k + 1.0)
     use = eligible & (jax.random.uniform(k_coin, (n,)) < share)
-    d0 = jnp.linalg.norm(goal - buf.ep_start[rows, slot], axis=-1)
+    d0 = jnp.linalg.norm(goal - info["start"], axis=-1)
     r, terminal = fns.relabel_transition(batch["next_obs"], goal, d0)
     out = dict(
         obs=jnp.where(use[:, None], fns.relabel(batch["obs"], goal), batch["obs"]),

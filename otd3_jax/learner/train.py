@@ -81,9 +81,11 @@ def _state_sharding(mesh, ts: "TrainState"):
     rep = NamedSharding(mesh, P())
     shard = NamedSharding(mesh, P("data"))
     by_ndim = lambda t: jax.tree.map(lambda x: shard if x.ndim >= 1 else rep, t)  # noqa: E731
+    buffer = jax.tree.map(lambda s: NamedSharding(mesh, s), B.buffer_spec(ts.buffer),
+                          is_leaf=lambda x: isinstance(x, P))  # Copy axis: axis 1 of the packed fields.
     return ts.replace(
         params=jax.tree.map(lambda _: rep, ts.params), target=jax.tree.map(lambda _: rep, ts.target),
-        opt=jax.tree.map(lambda _: rep, ts.opt), buffer=by_ndim(ts.buffer), env_state=by_ndim(ts.env_state),
+        opt=jax.tree.map(lambda _: rep, ts.opt), buffer=buffer, env_state=by_ndim(ts.env_state),
         key=rep, env_steps=rep, updates=rep, episodes=rep, stage=rep)
 
 
@@ -190,7 +192,7 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         from jax.sharding import PartitionSpec as P
 
         def sample(buf, key):
-            specs = jax.tree.map(lambda x: P("data") if x.ndim >= 1 else P(), buf)
+            specs = B.buffer_spec(buf)
 
             def local(b, k):  # One device: its buffer shard, its share of the batch.
                 return sample_local(b, jax.random.fold_in(k, jax.lax.axis_index("data")), lc.batch_size // ndev)
