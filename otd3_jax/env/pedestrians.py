@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from otd3_jax.env import fastrand
 
-from otd3_jax.env.scene import _static_clearance_xy, inside_bounds, pick_best, static_clearance, static_clearance_xy
+from otd3_jax.env.scene import _static_clearance_xy, materialize, pick_best, static_clearance_xy
 from otd3_jax.env.types import Pedestrians, Scene, ScenarioData
 
 WAYPOINT_REACHED = 0.3  # m
@@ -35,11 +35,13 @@ def sample_free_points(key, scene: Scene, n: int, clearance: float, tries: int) 
     ok (n,) bool) where ok is False for a point that found no free spot (it then gets the first try).
     """
     lo, hi = scene.bounds[:2] + clearance, scene.bounds[2:] - clearance
-    u = fastrand.uniform(key, (2, n, tries))
+    # Candidates as one flat (n * tries,) vector: the clearance loop then vectorises over a long
+    # minor axis ((n, tries) = (6, 8) ran ~4x slower per point).
+    u = fastrand.uniform(key, (2, n * tries))
     x = lo[0] + u[0] * (hi[0] - lo[0])
     y = lo[1] + u[1] * (hi[1] - lo[1])
-    free = (static_clearance_xy(scene, x, y) >= clearance).astype(jnp.float32)
-    px, py = pick_best(free, x, y)
+    free = (static_clearance_xy(scene, x, y) >= clearance).astype(jnp.float32).reshape(n, tries)
+    px, py = pick_best(free, x.reshape(n, tries), y.reshape(n, tries))
     return jnp.stack([px, py], -1), jnp.max(free, axis=-1) > 0.0
 
 
@@ -57,11 +59,25 @@ def init(key: jax.Array, scene: Scene, scenario: ScenarioData, max_peds: int, pe
 
 
 def preferred_velocity(peds: Pedestrians, key: jax.Array, scenario: ScenarioData, dt: float) -> jax.Array:
-    """Velocity (P, 2) towards each waypoint at the preferred speed, heading noise drawn once per dt."""
-    to_wp = peds.waypoint - peds.pos
-    heading = jnp.arctan2(to_wp[:, 1], to_wp[:, 0])
-    heading = heading + scenario.ped_heading_noise * jnp.sqrt(dt) * fastrand.normal(key, heading.shape)
-    return peds.pref_speed[:, None] * jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1)
+    """Velocity (P, 2) towards each waypoint at the preferred speed, heading noise drawn once per dt.
+
+    The noise turns the heading by atan(delta), delta ~ N(0, noise^2 dt) (Irwin-Hall: a sum of four
+    uniforms), i.e. by ~delta for the small angles used. Written without per-pedestrian
+    transcendentals and one pedestrian at a time: on (copies, P) arrays with P ~ 6 XLA's CPU loops
+    run scalar, and arctan2/cos/sin/log there were measured at ~6 ms per step for 4096 copies.
+    """
+    u = fastrand.uniform(key, (4, peds.pos.shape[0]))
+    sigma = scenario.ped_heading_noise * jnp.sqrt(dt) * jnp.sqrt(3.0)
+    vel = []
+    for j in range(peds.pos.shape[0]):
+        dx, dy = peds.waypoint[j, 0] - peds.pos[j, 0], peds.waypoint[j, 1] - peds.pos[j, 1]
+        at = (dx * dx + dy * dy) < 1e-12  # On the waypoint: head +x, like arctan2(0, 0) = 0.
+        dx, dy = jnp.where(at, 1.0, dx), jnp.where(at, 0.0, dy)
+        delta = sigma * (u[0, j] + u[1, j] + u[2, j] + u[3, j] - 2.0)
+        rx, ry = dx - delta * dy, dy + delta * dx  # (d + delta * perp(d)): a turn by atan(delta).
+        scale = peds.pref_speed[j] / jnp.maximum(jnp.sqrt(rx * rx + ry * ry), 1e-6)
+        vel.append(jnp.stack([rx * scale, ry * scale]))
+    return jnp.stack(vel) if vel else jnp.zeros((0, 2), jnp.float32)
 
 
 def _static_repulsion(scene: Scene, p: jax.Array, ped_radius: float) -> jax.Array:
@@ -101,8 +117,17 @@ def move(peds: Pedestrians, v_pref: jax.Array, scene: Scene, robot_pos: jax.Arra
         vmax = 1.3 * peds.pref_speed[:, None]
         vel = vel * jnp.minimum(1.0, vmax / jnp.maximum(speed, 1e-6))
     new_pos = peds.pos + vel * dt
-    free = static_clearance(scene, new_pos) >= ped_radius
-    ok = free & inside_bounds(scene, new_pos, ped_radius)
+
+    def free_moves():  # One pedestrian at a time: vectorises over copies (see preferred_velocity).
+        b, oks = scene.bounds, []
+        for j in range(new_pos.shape[0]):
+            x, y = new_pos[j, 0], new_pos[j, 1]
+            inside = (x >= b[0] + ped_radius) & (x <= b[2] - ped_radius) & (y >= b[1] + ped_radius) & (
+                y <= b[3] - ped_radius)
+            oks.append(inside & (_static_clearance_xy(scene, x, y) >= ped_radius))
+        return jnp.stack(oks) if oks else jnp.zeros((0,), bool)
+
+    ok = materialize(free_moves, new_pos)
     return peds.replace(
         pos=jnp.where(ok[:, None], new_pos, peds.pos),
         vel=jnp.where(ok[:, None], vel, 0.0),
@@ -113,7 +138,8 @@ def move(peds: Pedestrians, v_pref: jax.Array, scene: Scene, robot_pos: jax.Arra
 def renew_waypoints(peds: Pedestrians, key: jax.Array, scene: Scene, scenario: ScenarioData, blocked: jax.Array,
                     ped_radius: float, tries: int = 8) -> Pedestrians:
     """New waypoint and timer for pedestrians that arrived, ran out of time or were blocked."""
-    arrived = jnp.linalg.norm(peds.waypoint - peds.pos, axis=-1) < WAYPOINT_REACHED
+    gap = peds.waypoint - peds.pos
+    arrived = gap[:, 0] ** 2 + gap[:, 1] ** 2 < WAYPOINT_REACHED**2
     renew = arrived | (peds.timer <= 0.0) | blocked
     k_pts, k_t = fastrand.split(key, 2)
     new_wp, _ = sample_free_points(k_pts, scene, peds.pos.shape[0], ped_radius + 0.05, tries)
