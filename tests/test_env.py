@@ -250,6 +250,7 @@ def test_scenario_data_swaps_without_recompiling(step_fn, start):
     scen = jax.tree.map(lambda x: jnp.broadcast_to(x, (N, *x.shape)), eval1.scenario)
     pose = jnp.tile(jnp.array([0.3, 1.0, np.pi]), (N, 1))
     s0 = hand_state(start, scenario=scen, pose=pose, scene=walls_only(start), peds=no_peds(start))
+    step_fn(start, jnp.zeros((N, 3)))  # Compiled for the preset's own data first (order-independent).
     before = step_fn._cache_size()
     s1 = step_fn(s0, jnp.tile(jnp.array([1.0, 0.0, 0.0]), (N, 1)))
     assert step_fn._cache_size() == before

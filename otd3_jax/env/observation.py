@@ -96,13 +96,16 @@ def achieved_goal(obs: jax.Array) -> jax.Array:
     return obs[..., 0:2] * POS_SCALE
 
 
+def _pose(obs: jax.Array) -> jax.Array:
+    """The robot pose (..., 3) encoded in observations (..., D)."""
+    heading = jnp.arctan2(obs[..., 6], obs[..., 5])
+    return jnp.concatenate([achieved_goal(obs), heading[..., None]], -1)
+
+
 def relabel(obs: jax.Array, goal: jax.Array, params: EnvParams) -> jax.Array:
     """The observation (..., D) with its goal block recomputed for `goal` (..., 2)."""
     lay = ObsLayout(params.lidar_obs_size)
-    pos = obs[..., 0:2] * POS_SCALE
-    heading = jnp.arctan2(obs[..., 6], obs[..., 5])
-    pose = jnp.concatenate([pos, heading[..., None]], -1)
-    return jnp.concatenate([obs[..., : lay.goal_block.start], goal_features(pose, goal)], -1)
+    return jnp.concatenate([obs[..., : lay.goal_block.start], goal_features(_pose(obs), goal)], -1)
 
 
 def relabel_reward(next_obs: jax.Array, goal: jax.Array, d0: jax.Array, params: EnvParams,
@@ -117,9 +120,7 @@ def relabel_reward(next_obs: jax.Array, goal: jax.Array, d0: jax.Array, params: 
     """
     coefs = RewardCoefs() if coefs is None else coefs
     lay = ObsLayout(params.lidar_obs_size)
-    pos = next_obs[..., 0:2] * POS_SCALE
-    heading = jnp.arctan2(next_obs[..., 6], next_obs[..., 5])
-    pose = jnp.concatenate([pos, heading[..., None]], -1)
+    pose = _pose(next_obs)
     twist = jnp.concatenate([next_obs[..., 2:4] * params.v_max, next_obs[..., 4:5] * params.omega_max], -1)
     lidar_min = jnp.min(next_obs[..., lay.lidar], axis=-1) * params.max_range
     collided = next_obs[..., lay.collision] > 0.5

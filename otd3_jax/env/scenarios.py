@@ -85,17 +85,21 @@ class ScenarioSpec:
             raise ValueError(f"scenario {self.name!r}: heading_noise {self.ped_heading_noise} must be >= 0")
 
     @property
+    def walls(self) -> list[tuple[float, float, float, float]]:
+        """Arena walls + interior walls: the segments that never move."""
+        return arena_walls(*self.arena) + [tuple(s) for s in self.segments]
+
+    @property
     def all_segments(self) -> list[tuple[float, float, float, float]]:
-        """Arena walls + interior walls + box edges (box edges last, so they can move)."""
-        segs = arena_walls(*self.arena) + [tuple(s) for s in self.segments]
+        """Walls + box edges (box edges last, so they can move)."""
+        segs = self.walls
         for b in self.boxes:
             segs += box_segments(*b)
         return segs
 
     def scene(self) -> Scene:
         """The fixed layout as a Scene, exactly sized."""
-        segs = arena_walls(*self.arena) + [tuple(s) for s in self.segments]
-        return make_scene(circles=self.discs, segments=segs, boxes=self.boxes, bounds=(0.0, 0.0, *self.arena))
+        return make_scene(circles=self.discs, segments=self.walls, boxes=self.boxes, bounds=(0.0, 0.0, *self.arena))
 
 
 # A fixed layout per preset, in an 8 m x 8 m arena.
@@ -226,7 +230,7 @@ def check_feasible(spec: ScenarioSpec, params: EnvParams) -> None:
 
 def to_data(spec: ScenarioSpec, params: EnvParams) -> ScenarioData:
     """Pad a spec to the env's capacities."""
-    walls = arena_walls(*spec.arena) + [tuple(s) for s in spec.segments]
+    walls = spec.walls
     max_boxes = params.max_boxes
     n_fixed = params.max_segments - 4 * max_boxes
     if len(spec.boxes) > max_boxes:

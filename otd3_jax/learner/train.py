@@ -46,10 +46,6 @@ class TrainState:
     stage: jax.Array  # () int32 curriculum stage.
 
 
-METRICS = ("reward", "goals", "static_collisions", "ped_collisions", "timeouts", "episodes", "overrides",
-           "critic_loss", "actor_loss", "q", "relabelled", "loss_count", "actor_count", "steps", "transitions")
-
-
 class Trainer(NamedTuple):
     config: TrainConfig
     env: Any
@@ -244,9 +240,7 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
     update = dqn_update if is_dqn else td3_update
 
     def learn(ts: TrainState, key) -> tuple[TrainState, dict]:
-        def body(ts, k):
-            return update(ts, k)
-        ts, m = jax.lax.scan(body, ts, jax.random.split(key, lc.updates_per_step))
+        ts, m = jax.lax.scan(update, ts, jax.random.split(key, lc.updates_per_step))
         m = jax.tree.map(jnp.sum, m)
         m["loss_count"] = jnp.float32(lc.updates_per_step)
         return ts, m
