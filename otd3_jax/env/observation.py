@@ -102,6 +102,17 @@ def _pose(obs: jax.Array) -> jax.Array:
     return jnp.concatenate([achieved_goal(obs), heading[..., None]], -1)
 
 
+def decode(obs: jax.Array, params: EnvParams) -> dict[str, jax.Array]:
+    """The physical quantities in observations (..., D), in SI units: position (..., 2) m,
+    velocity (..., 2) m/s (world), omega (...) rad/s, heading (...) rad, wheels (..., 3) rad/s,
+    collided (...) bool."""
+    lay = ObsLayout(params.lidar_obs_size)
+    return dict(position=achieved_goal(obs), velocity=obs[..., lay.velocity] * params.v_max,
+                omega=obs[..., lay.omega] * params.omega_max, heading=_pose(obs)[..., 2],
+                wheels=obs[..., lay.wheels] * kinematics.wheel_limit(params),
+                collided=obs[..., lay.collision] > 0.5)
+
+
 def relabel(obs: jax.Array, goal: jax.Array, params: EnvParams) -> jax.Array:
     """The observation (..., D) with its goal block recomputed for `goal` (..., 2)."""
     lay = ObsLayout(params.lidar_obs_size)

@@ -88,7 +88,9 @@ def restore_checkpoint(run_dir: str, template: T.TrainState) -> tuple[T.TrainSta
 
 
 def save_policy(run_dir: str, params: dict, cfg: C.TrainConfig) -> str:
-    """The final policy parameters (actor or Q-network) and the config beside them."""
+    """The final policy parameters (actor or Q-network) and the config beside them.
+
+    With `cfg.num_seeds` > 1, `params` holds every seed stacked on a leading axis."""
     path = os.path.abspath(os.path.join(run_dir, "policy"))
     if os.path.exists(path):
         shutil.rmtree(path)
@@ -102,13 +104,24 @@ def save_policy(run_dir: str, params: dict, cfg: C.TrainConfig) -> str:
 
 
 def load_policy(path: str):
-    """(params, config, policy_fn) from a `policy/` folder (or a run directory holding one)."""
+    """(params, config, policy_fn) from a `policy/` folder (or a run directory holding one).
+
+    `policy_fn(params, obs (..., D)) -> action (..., A)` is deterministic. When the run trained
+    `config.num_seeds` > 1 seeds, every leaf of `params` has a leading seed axis (take seed i with
+    `jax.tree.map(lambda x: x[i], params)`).
+    Raises:
+      ValueError: no policy there.
+    """
     if os.path.isdir(os.path.join(path, "policy")):
         path = os.path.join(path, "policy")
+    if not os.path.exists(os.path.join(path, "config.yaml")) or not os.path.isdir(os.path.join(path, "params")):
+        raise ValueError(f"{path!r} holds no policy (expected config.yaml and params/ there or under policy/)")
     cfg = C.from_yaml(os.path.join(path, "config.yaml"))
     tr = T.make_trainer(cfg)
     ck = _checkpointer()
-    template = jax.eval_shape(tr.init, jax.random.PRNGKey(0)).params
+    keys = jax.random.split(jax.random.PRNGKey(0), cfg.num_seeds)
+    init = jax.vmap(tr.init) if cfg.num_seeds > 1 else (lambda k: tr.init(k[0]))
+    template = jax.eval_shape(init, keys).params
     key = "q" if cfg.algo == "dqn" else "actor"
     params = ck.restore(os.path.join(os.path.abspath(path), "params"), {key: template[key]})
     return params, cfg, tr.policy
@@ -225,8 +238,7 @@ def run(cfg: C.TrainConfig, log=print) -> dict[str, Any]:
             save_checkpoint(run_dir, i, ts, cfg.checkpoint_buffer)
     bar.close()
     writer.close()
-    params = jax.tree.map(lambda x: x[0], ts.params) if S > 1 else ts.params
-    policy_dir = save_policy(run_dir, params, cfg)
+    policy_dir = save_policy(run_dir, ts.params, cfg)
     log(f"compile+first chunk: {compile_s:.1f}s, total wall time {time.perf_counter() - t_start:.1f}s")
     log(f"final evaluation on {cfg.eval_scenario or cfg.scenario} (deterministic policy, {cfg.eval_envs} copies x "
         f"{cfg.eval_steps} steps): success_rate={last_eval.get('success_rate', float('nan')):.3f} "

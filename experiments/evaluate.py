@@ -1,0 +1,135 @@
+"""Evaluate a trained policy with the protocol of SPEC §4 and write its tables.
+
+    python -m experiments.evaluate run_dir=pretrained/otd3 scenario=all
+    python -m experiments.evaluate run_dir=runs/<run> scenario=eval-2 targets=100 copies=16 seed=0 out_dir=eval/mine
+    python -m experiments.evaluate run_dir=runs/<run> scenario=my_scene.yaml
+
+Keys: run_dir (a run directory or a policy folder, e.g. `pretrained/otd3`), scenario (eval-1 | eval-2 |
+eval-3 | all | any preset | a YAML path), targets (consecutive targets per copy, 100), copies (16),
+seed (evaluation seed, 0), out_dir (default <run_dir>/eval), gif (true: also a GIF per scenario).
+Writes <out_dir>/<scenario>/table.md and table.csv and prints each table. The policy runs with the
+env options it was trained with (safety filter included); a run with several seeds is evaluated
+seed by seed and its interval is over seeds, otherwise over copies.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+EVAL_SCENARIOS = ("eval-1", "eval-2", "eval-3")
+
+
+@dataclass
+class EvalConfig:
+    run_dir: str = ""
+    scenario: str = "all"
+    targets: int = 100
+    copies: int = 16
+    seed: int = 0
+    out_dir: str = ""
+    gif: bool = False
+
+
+def parse(argv: list[str]) -> EvalConfig:
+    """EvalConfig from `key=value` overrides; ValueError names a bad key or value."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    for a in argv:
+        if "=" not in a or a.startswith("="):
+            raise ValueError(f"argument {a!r} is not of the form key=value")
+    try:
+        cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(EvalConfig), OmegaConf.from_dotlist(argv)))
+    except OmegaConfBaseException as e:
+        raise ValueError(f"bad argument: {str(e).splitlines()[0]}") from None
+    if not cfg.run_dir:
+        raise ValueError("run_dir= is required (a run directory or a policy folder such as pretrained/otd3)")
+    if not os.path.exists(cfg.run_dir):
+        raise ValueError(f"run_dir={cfg.run_dir!r} does not exist")
+    if cfg.targets < 1:
+        raise ValueError(f"targets={cfg.targets} is invalid: must be >= 1")
+    if cfg.copies < 1:
+        raise ValueError(f"copies={cfg.copies} is invalid: must be >= 1")
+    return cfg
+
+
+def scenarios_of(name: str) -> list[str]:
+    """The scenario names `scenario=` selects (validated: unknown names and bad YAML raise)."""
+    from otd3_jax.env.scenarios import get_spec
+
+    names = list(EVAL_SCENARIOS) if name == "all" else [name]
+    for n in names:
+        get_spec(n)
+    return names
+
+
+def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies: int = 16, seed: int = 0,
+                    log=print) -> dict:
+    """Run the protocol for the policy at `path` on each scenario.
+
+    Returns {scenario: Attempts} with fields (copies, targets), or (seeds, copies, targets) for a
+    multi-seed run, plus "_config" (the run's TrainConfig) and "_env" (the env used).
+    """
+    import jax
+
+    from otd3_jax import env as E
+    from otd3_jax.evaluate import make_protocol
+    from otd3_jax.learner.config import env_kwargs
+    from otd3_jax.learner.run import enable_compilation_cache, load_policy
+
+    enable_compilation_cache()
+    params, cfg, policy = load_policy(path)
+    env = E.make(scenarios[0], share_with=tuple(scenarios), **env_kwargs(cfg))
+    protocol = make_protocol(env, policy, targets=targets, copies=copies)
+    if cfg.num_seeds > 1:  # Same evaluation key for every seed: common random numbers.
+        protocol = jax.jit(jax.vmap(protocol, in_axes=(0, None, None)))
+    out: dict = {"_config": cfg, "_env": env}
+    for name in scenarios:
+        data = E.scenarios.to_data(E.get_spec(name), env.params)
+        t0 = time.perf_counter()
+        out[name] = jax.device_get(protocol(params, jax.random.PRNGKey(seed), data))
+        log(f"{name}: {copies} copies x {targets} targets in {time.perf_counter() - t0:.1f}s")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        print(__doc__)
+        return 0
+    try:
+        cfg = parse(argv)
+        names = scenarios_of(cfg.scenario)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    from otd3_jax.evaluate import summarize, write_tables
+
+    try:
+        res = evaluate_policy(cfg.run_dir, names, cfg.targets, cfg.copies, cfg.seed)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    tcfg, env = res["_config"], res["_env"]
+    out_dir = cfg.out_dir or os.path.join(cfg.run_dir, "eval")
+    label = f"{tcfg.algo}" + (f" ({tcfg.num_seeds} seeds)" if tcfg.num_seeds > 1 else "")
+    for name in names:
+        rows = {label: summarize(res[name], env.params.dt)}
+        scen = os.path.splitext(os.path.basename(name))[0]
+        md = write_tables(rows, os.path.join(out_dir, scen), title=f"{scen}: {cfg.copies} copies x {cfg.targets} "
+                          f"targets, seed {cfg.seed}, mean ± 95% interval")
+        print(md)
+    if cfg.gif:
+        from otd3_jax.figures import policy_gifs
+
+        for path in policy_gifs({label: cfg.run_dir}, names, out_dir, seed=cfg.seed):
+            print(f"wrote {path}")
+    print(f"tables written under {out_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,141 @@
+"""The evaluation protocol (SPEC §4) on scripted policies whose outcome is known, its statistics and tables."""
+
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from otd3_jax import env as E
+from otd3_jax.evaluate import (METRICS, Attempts, follow_goals, goal_sequence, make_protocol, summarize,
+                               t_interval, write_tables)
+
+EMPTY = E.ScenarioSpec("empty", arena=(8.0, 8.0))  # Walls only.
+
+
+def _env(**kw):
+    return E.make(EMPTY, share_with=(), num_beams=36, obs_bins=12, **kw)
+
+
+def _bearing(env, obs):
+    g = env.layout.goal_block.start
+    return obs[..., g + 3], obs[..., g + 4]  # cos e, sin e: goal bearing in the robot frame.
+
+
+def to_goal(env):
+    """Drive straight at the goal (body frame), no rotation."""
+    def policy(params, obs):
+        c, s = _bearing(env, obs)
+        return jnp.stack([c, s, jnp.zeros_like(c)], -1)
+    return policy
+
+
+def away_from_goal(env):
+    """Drive straight away from the goal: distance grows until a wall stops the robot."""
+    def policy(params, obs):
+        c, s = _bearing(env, obs)
+        return jnp.stack([-c, -s, jnp.zeros_like(c)], -1)
+    return policy
+
+
+@pytest.fixture(scope="module")
+def straight():
+    env = _env()
+    a = make_protocol(env, to_goal(env), targets=12, copies=4)(None, jax.random.PRNGKey(0), env.scenario)
+    return env, jax.device_get(a)
+
+
+def test_straight_line_policy_in_empty_arena_scores_100_percent(straight):
+    env, a = straight
+    assert a.outcome.shape == (4, 12)
+    assert np.all(a.outcome == 0)
+    s = summarize(a, env.params.dt)
+    assert s["success_rate"][0] == 1.0 and s["timeout_rate"][0] == 0.0
+    assert s["static_collision_rate"][0] == 0.0 and s["ped_collision_rate"][0] == 0.0
+    # A straight line stops at the goal radius: the path is the distance minus at most 0.3 m (+ one step).
+    ok = a.distance >= 1.0 - 1e-3
+    assert np.all(ok), a.distance.min()
+    assert np.all(a.path_length <= a.distance + 1e-3)
+    assert np.all(a.path_length >= a.distance - env.params.goal_radius - 1e-3)
+    # Time is actions x dt; at most v_max, so at least (d - 0.3) / (v_max dt) actions.
+    assert np.all(a.actions >= np.floor((a.distance - env.params.goal_radius) / (env.params.v_max * env.params.dt)))
+    assert math.isclose(s["time_to_goal_s"][0], s["actions_per_goal"][0] * env.params.dt, rel_tol=1e-6)
+    # No rotation is ever commanded.
+    assert s["smooth_dw"][0] < 1e-4
+
+
+def test_table_columns_present_and_finite(straight, tmp_path):
+    env, a = straight
+    s = summarize(a, env.params.dt)
+    assert set(k for k, _, _ in METRICS) == set(s)
+    for k, (m, h) in s.items():
+        assert math.isfinite(m) and math.isfinite(h), k
+    md = write_tables({"scripted": s}, str(tmp_path), title="empty")
+    assert md.count("\n| scripted |") == 1
+    rows = open(tmp_path / "table.csv").read().splitlines()
+    assert rows[0].split(",")[1:] == [c for k, _, _ in METRICS for c in (k, f"{k}_ci95")]
+    vals = [float(v) for v in rows[1].split(",")[1:]]
+    assert len(vals) == 2 * len(METRICS) and all(math.isfinite(v) for v in vals)
+
+
+def test_policy_driving_into_the_wall_scores_zero_with_all_static_collisions():
+    env = _env()
+    a = jax.device_get(make_protocol(env, away_from_goal(env), targets=10, copies=4)(None, jax.random.PRNGKey(1),
+                                                                                       env.scenario))
+    s = summarize(a, env.params.dt)
+    assert s["success_rate"][0] == 0.0
+    assert s["static_collision_rate"][0] == 1.0
+    assert s["ped_collision_rate"][0] == 0.0 and s["timeout_rate"][0] == 0.0
+    assert math.isnan(s["time_to_goal_s"][0])  # No successful attempt to time.
+
+
+def test_with_the_safety_filter_the_wall_policy_times_out_instead():
+    env = _env(safety_filter=True, episode_time=10.0)
+    a = jax.device_get(make_protocol(env, away_from_goal(env), targets=3, copies=2)(None, jax.random.PRNGKey(1),
+                                                                                      env.scenario))
+    assert np.all(a.outcome == 3)
+    assert np.all(a.actions == env.params.episode_steps)
+
+
+def test_step_budget_leaves_unfinished_attempts_marked():
+    env = _env()
+    a = jax.device_get(make_protocol(env, to_goal(env), targets=50, copies=2, max_steps=30)(
+        None, jax.random.PRNGKey(0), env.scenario))
+    assert np.any(a.outcome == -1) and np.all(a.outcome[:, -1] == -1)
+    s = summarize(a, env.params.dt)  # Rates count finished attempts only.
+    assert s["success_rate"][0] == 1.0
+
+
+def test_t_interval_and_seed_pooling():
+    m, h = t_interval(np.array([1.0, 2.0, 3.0]))
+    assert m == 2.0 and math.isclose(h, 4.303 * 1.0 / math.sqrt(3), rel_tol=1e-4)
+    assert math.isnan(t_interval(np.array([5.0]))[1])
+    # Three seeds x two copies: the unit is the seed, its copies pooled.
+    out = np.array([[[0, 0], [0, 1]], [[0, 0], [0, 0]], [[1, 1], [1, 1]]], np.int32)  # (3, 2, 2)
+    z = np.ones_like(out, np.float32)
+    a = Attempts(out, z.astype(np.int32), z, z, z, z, z)
+    s = summarize(a, 0.25)
+    assert math.isclose(s["success_rate"][0], (0.75 + 1.0 + 0.0) / 3)
+
+
+def test_bad_protocol_arguments_raise():
+    env = _env()
+    with pytest.raises(ValueError, match="targets=0"):
+        make_protocol(env, to_goal(env), targets=0)
+    with pytest.raises(ValueError, match="copies=0"):
+        make_protocol(env, to_goal(env), copies=0)
+
+
+def test_follow_goals_visits_the_same_goals_in_order():
+    env = _env()
+    goals, first = goal_sequence(env, jax.random.PRNGKey(3), env.scenario, 3)
+    assert goals.shape == (3, 2)
+    assert np.all(np.linalg.norm(np.diff(np.asarray(goals), axis=0), axis=-1) >= env.params.goal_min_dist - 1e-4)
+    states = jax.jit(lambda g, s: follow_goals(env, to_goal(env), None, s, g, 120))(goals, first)
+    reached = np.asarray(states.metrics["goals"][1:]) > 0
+    assert reached.sum() >= 3
+    hit = np.nonzero(reached)[0][:3] + 1
+    pos = np.asarray(states.pipeline_state.pose[hit, :2])
+    assert np.all(np.linalg.norm(pos - np.asarray(goals), axis=-1) < env.params.goal_radius)
