@@ -676,3 +676,36 @@ def test_reset_and_step_shapes(env, start, step_fn):
     assert set(start.info) >= {"truncation", "last_obs", "overridden", "d0", "start"}
     s1 = step_fn(start, zeros_action(env))
     assert jax.tree.map(lambda x: (x.shape, x.dtype), s1) == jax.tree.map(lambda x: (x.shape, x.dtype), start)
+
+
+def test_lidar_history_observes_the_previous_scans():
+    """lidar_history=2: the observation carries the two previous pooled scans, newest first; a
+    respawn starts a fresh history (its own scan repeated); the goal block stays last."""
+    e = make("train-crowded", lidar_history=2, num_beams=36, obs_bins=12)
+    lay = e.layout
+    assert lay.lidar_history == slice(23, 47) and lay.goal_block == slice(47, 52) and e.observation_size == 52
+    n = 64
+    st = jax.jit(jax.vmap(e.reset))(jax.random.split(jax.random.PRNGKey(2), n))
+    step = jax.jit(jax.vmap(e.step))
+    o = np.asarray(st.obs)
+    np.testing.assert_array_equal(o[:, 23:35], o[:, lay.lidar])  # Reset: history = the first scan.
+    acts = random_actions(np.random.default_rng(1), n, 60)
+    prev, prev_hist = o[:, lay.lidar], o[:, lay.lidar_history]
+    respawns = 0
+    for a in acts:
+        st = step(st, jnp.asarray(a))
+        o, lo = np.asarray(st.obs), np.asarray(st.info["last_obs"])
+        col = (np.asarray(st.metrics["static_collisions"]) + np.asarray(st.metrics["ped_collisions"])) > 0
+        ok = ~col
+        np.testing.assert_array_equal(o[ok, 23:35], prev[ok])  # Newest history frame = last step's scan.
+        np.testing.assert_array_equal(o[ok, 35:47], prev_hist[ok, :12])
+        np.testing.assert_array_equal(lo[ok, lay.lidar_history], o[ok, lay.lidar_history])
+        np.testing.assert_array_equal(o[col, 23:35], o[col, lay.lidar])
+        np.testing.assert_array_equal(o[col, 35:47], o[col, lay.lidar])
+        respawns += col.sum()
+        prev, prev_hist = o[:, lay.lidar], o[:, lay.lidar_history]
+    assert respawns > 0
+    # The reward recomputed from the observation still uses the current scan only.
+    r, _ = e.relabel_reward(jnp.asarray(lo), jnp.asarray(o[:, lay.goal_block][:, :2] * POS_SCALE),
+                            st.info["d0"])
+    assert np.all(np.isfinite(np.asarray(r)))

@@ -83,7 +83,7 @@ class NavEnv(Env):
         self.spec = spec
         self.scenario = to_data(spec, params)
         self.coefs = RewardCoefs() if coefs is None else coefs
-        self.layout = observation.ObsLayout(params.lidar_obs_size)
+        self.layout = observation.ObsLayout.of(params)
 
     # ------------------------------------------------------------------ brax Env interface
     @property
@@ -173,8 +173,13 @@ class NavEnv(Env):
                             p.ped_radius, p.lidar_noise_std, k_noise)
         r, _ = compute_reward(pose, twist, jnp.min(ranges), es.goal, es.d0, collided, es.coefs,
                               p.robot_radius, p.v_max, p.goal_radius)
+        hist = es.lidar_hist
+        if p.lidar_history:  # Shift in the scan this step started from; a respawn starts a fresh history.
+            hist = jnp.concatenate([observation.pooled(es.lidar, p)[None], es.lidar_hist[:-1]])
+            fresh = jnp.broadcast_to(observation.pooled(ranges, p), hist.shape)
+            nxt = nxt.replace(lidar_hist=jnp.where(collided, fresh, hist))
         nxt = nxt.replace(lidar=ranges)
-        last_obs = self._observe(stepped.replace(lidar=jnp.where(collided, es.lidar, ranges)))
+        last_obs = self._observe(stepped.replace(lidar=jnp.where(collided, es.lidar, ranges), lidar_hist=hist))
         obs = jnp.where(done, self._observe(nxt), last_obs)
 
         fl = lambda x: x.astype(jnp.float32)  # noqa: E731
@@ -214,12 +219,14 @@ class NavEnv(Env):
         else:
             ranges = jnp.full((p.num_beams,), p.max_range, jnp.float32)
         z3 = jnp.zeros(3, jnp.float32)
-        return EnvState(pose=pose, twist=z3, wheel_speeds=z3, goal=goal, d0=jnp.linalg.norm(goal - pose[:2]),
+        hist = jnp.broadcast_to(observation.pooled(ranges, p), (p.lidar_history, p.lidar_obs_size))
+        return EnvState(lidar_hist=hist, pose=pose, twist=z3, wheel_speeds=z3, goal=goal, d0=jnp.linalg.norm(goal - pose[:2]),
                         start=pose[:2], t=jnp.zeros((), jnp.int32), collided=jnp.zeros((), bool), lidar=ranges,
                         scene=scene, peds=peds, scenario=scenario, coefs=coefs, key=key_state)
 
     def _observe(self, es: EnvState) -> jax.Array:
-        return observation.observe(es.pose, es.twist, es.wheel_speeds, es.collided, es.lidar, es.goal, self.params)
+        return observation.observe(es.pose, es.twist, es.wheel_speeds, es.collided, es.lidar, es.goal, self.params,
+                                   es.lidar_hist)
 
     # ------------------------------------------------------------------ relabelling API (for HER)
     def achieved_goal(self, obs: jax.Array) -> jax.Array:

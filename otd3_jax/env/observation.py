@@ -11,9 +11,12 @@ Layout of the flat float32 vector (L = obs_bins, or num_beams when obs_bins = 0)
 | [7:10]         | wheel speeds theta_dot_1..3                          | / wheel limit    |
 | [10]           | collision flag                                       | 0 / 1            |
 | [11:11+L]      | lidar, min-pooled into L sectors                     | / max_range      |
-| [11+L:13+L]    | goal x, y (world)                                    | / POS_SCALE      |
-| [13+L]         | goal distance                                        | / POS_SCALE      |
-| [14+L:16+L]    | cos e, sin e: goal bearing in the robot frame        | -                |
+| [11+L:11+M]    | the H = lidar_history previous scans, newest first   | / max_range      |
+| [11+M:13+M]    | goal x, y (world)                                    | / POS_SCALE      |
+| [13+M]         | goal distance                                        | / POS_SCALE      |
+| [14+M:16+M]    | cos e, sin e: goal bearing in the robot frame        | -                |
+
+with M = (1 + H) * L (H = 0 by default: the paper's eq. 19, nothing in between).
 
 The goal block is last; `relabel` replaces it for a substitute goal and `relabel_reward` recomputes
 the reward from the observation alone (everything D4 needs is in it).
@@ -39,6 +42,11 @@ class ObsLayout:
     """Index slices of the observation vector (see the module docstring)."""
 
     lidar_size: int
+    history: int = 0
+
+    @classmethod
+    def of(cls, params: EnvParams) -> "ObsLayout":
+        return cls(params.lidar_obs_size, params.lidar_history)
 
     position = slice(0, 2)
     velocity = slice(2, 4)
@@ -52,12 +60,17 @@ class ObsLayout:
         return slice(11, 11 + self.lidar_size)
 
     @property
+    def lidar_history(self) -> slice:
+        return slice(11 + self.lidar_size, 11 + (1 + self.history) * self.lidar_size)
+
+    @property
     def goal_block(self) -> slice:
-        return slice(11 + self.lidar_size, 11 + self.lidar_size + GOAL_SIZE)
+        start = self.lidar_history.stop
+        return slice(start, start + GOAL_SIZE)
 
     @property
     def size(self) -> int:
-        return 11 + self.lidar_size + GOAL_SIZE
+        return self.goal_block.stop
 
 
 def goal_features(pose: jax.Array, goal: jax.Array) -> jax.Array:
@@ -69,16 +82,24 @@ def goal_features(pose: jax.Array, goal: jax.Array) -> jax.Array:
     )
 
 
-def observe(pose, twist, wheels, collided, ranges, goal, params: EnvParams) -> jax.Array:
+def pooled(ranges: jax.Array, params: EnvParams) -> jax.Array:
+    """The observation's lidar sectors (..., L) in metres from a raw scan (..., num_beams)."""
+    return lidar.pool_sectors(ranges, params.obs_bins) if params.obs_bins else ranges
+
+
+def observe(pose, twist, wheels, collided, ranges, goal, params: EnvParams, history=None) -> jax.Array:
     """Build the observation (layout above) from one copy's quantities.
 
     Args:
       pose: (3,); twist: (3,) world frame; wheels: (3,); collided: () bool;
-      ranges: (num_beams,) raw lidar; goal: (2,).
+      ranges: (num_beams,) raw lidar; goal: (2,);
+      history: (lidar_history, L) previous pooled scans in metres (needed when lidar_history > 0).
     Returns:
       (ObsLayout.size,) float32.
     """
-    beams = lidar.pool_sectors(ranges, params.obs_bins) if params.obs_bins else ranges
+    beams = pooled(ranges, params)
+    if params.lidar_history:
+        beams = jnp.concatenate([beams, history.reshape(-1)])
     return jnp.concatenate([
         pose[:2] / POS_SCALE,
         twist[:2] / params.v_max,
@@ -106,7 +127,7 @@ def decode(obs: jax.Array, params: EnvParams) -> dict[str, jax.Array]:
     """The physical quantities in observations (..., D), in SI units: position (..., 2) m,
     velocity (..., 2) m/s (world), omega (...) rad/s, heading (...) rad, wheels (..., 3) rad/s,
     collided (...) bool."""
-    lay = ObsLayout(params.lidar_obs_size)
+    lay = ObsLayout.of(params)
     return dict(position=achieved_goal(obs), velocity=obs[..., lay.velocity] * params.v_max,
                 omega=obs[..., lay.omega] * params.omega_max, heading=_pose(obs)[..., 2],
                 wheels=obs[..., lay.wheels] * kinematics.wheel_limit(params),
@@ -115,7 +136,7 @@ def decode(obs: jax.Array, params: EnvParams) -> dict[str, jax.Array]:
 
 def relabel(obs: jax.Array, goal: jax.Array, params: EnvParams) -> jax.Array:
     """The observation (..., D) with its goal block recomputed for `goal` (..., 2)."""
-    lay = ObsLayout(params.lidar_obs_size)
+    lay = ObsLayout.of(params)
     return jnp.concatenate([obs[..., : lay.goal_block.start], goal_features(_pose(obs), goal)], -1)
 
 
@@ -130,7 +151,7 @@ def relabel_reward(next_obs: jax.Array, goal: jax.Array, d0: jax.Array, params: 
       (reward (...), arrived (...) bool), identical to what the env computes for that goal.
     """
     coefs = RewardCoefs() if coefs is None else coefs
-    lay = ObsLayout(params.lidar_obs_size)
+    lay = ObsLayout.of(params)
     pose = _pose(next_obs)
     twist = jnp.concatenate([next_obs[..., 2:4] * params.v_max, next_obs[..., 4:5] * params.omega_max], -1)
     lidar_min = jnp.min(next_obs[..., lay.lidar], axis=-1) * params.max_range

@@ -40,6 +40,9 @@ class EnvParams:
     max_range: float = 3.5
     lidar_noise_std: float = 0.0
     obs_bins: int = 40  # 0 = raw beams in the observation.
+    # Previous (pooled) scans also in the observation, newest first: 0 = eq. 19 exactly. One or two
+    # let a policy see which way pedestrians move (a single scan cannot tell).
+    lidar_history: int = 0
     # Goals (D8).
     goal_radius: float = 0.3
     goal_clearance: float = 0.4
@@ -77,6 +80,7 @@ class EnvParams:
             ("max_range", self.max_range > 0, "> 0"),
             ("lidar_noise_std", self.lidar_noise_std >= 0, ">= 0"),
             ("obs_bins", 0 <= self.obs_bins <= self.num_beams, f"in [0, num_beams={self.num_beams}]"),
+            ("lidar_history", 0 <= self.lidar_history <= 8, "in [0, 8]"),
             ("goal_radius", self.goal_radius > 0, "> 0"),
             ("goal_clearance", self.goal_clearance >= 0, ">= 0"),
             ("goal_min_dist", self.goal_min_dist >= 0, ">= 0"),
@@ -191,6 +195,7 @@ class EnvState:
     t: jax.Array  # () int32 actions taken in this episode.
     collided: jax.Array  # () bool: last step ended in a collision.
     lidar: jax.Array  # (num_beams,) last raw scan.
+    lidar_hist: jax.Array  # (lidar_history, lidar_obs_size) previous pooled scans (m), newest first.
     scene: Scene
     peds: Pedestrians
     scenario: ScenarioData

@@ -26,6 +26,7 @@ class EnvConfig:
 
     num_beams: int = 360  # Lidar beams (D8).
     obs_bins: int = 40  # Min-pooled sectors in the observation (D8); 0 = raw beams.
+    lidar_history: int = 0  # Previous pooled scans also observed (0 = eq. 19; >0 shows pedestrian motion).
     max_range: float = 3.5
     lidar_noise_std: float = 0.0
     action_mode: str = "omni"  # omni (3 actions) | unicycle (2).
