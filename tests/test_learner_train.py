@@ -244,3 +244,16 @@ def test_four_simulated_devices_train(tmp_path):
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900, env=env)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "OK" in res.stdout
+
+
+def test_scenario_mixture_splits_copies():
+    """scenario=a+b: copy i trains in scenario i mod 2, from the first reset and after respawns."""
+    cfg = tiny("algo=td3", "scenario=train-dynamic2+eval-2", "learning_starts=100000", "env.num_beams=36")
+    tr = T.make_trainer(cfg)
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    peds = np.asarray(ts.env_state.pipeline_state.scenario.num_peds)
+    np.testing.assert_array_equal(peds, np.tile([2, 4], cfg.num_envs // 2))
+    ts, _ = jax.jit(tr.chunk)(ts)
+    np.testing.assert_array_equal(np.asarray(ts.env_state.pipeline_state.scenario.num_peds), peds)
+    with pytest.raises(ValueError, match="nowhere"):
+        T.make_trainer(tiny("scenario=train-dynamic2+nowhere"))

@@ -76,11 +76,13 @@ def test_pick_best_first_maximum_wins():
 
 # ------------------------------------------------------------------ presets
 def test_presets_match_spec_table():
-    assert set(PRESETS) == {"train-static", "train-dynamic2", "train-crowded", "eval-1", "eval-2", "eval-3"}
+    assert set(PRESETS) == {"train-static", "train-dynamic2", "train-crowded", "train-rooms", "eval-1", "eval-2",
+                            "eval-3"}
     table = {  # name: (discs, boxes, interior segments, pedestrians, randomised)
         "train-static": (None, None, 0, 0, True),
         "train-dynamic2": (0, 0, 0, 2, True),
         "train-crowded": (4, 2, 0, 6, True),
+        "train-rooms": (2, 0, 4, 3, True),
         "eval-1": (4, 0, None, 2, False),
         "eval-2": (2, 0, 0, 4, False),
         "eval-3": (4, 2, 0, 6, False),
@@ -140,6 +142,38 @@ def test_sample_scene_randomised_copies_differ(crowded, sample_scenes):
     assert np.all(c[..., 0] - c[..., 2] >= 0.5 - 1e-5) and np.all(c[..., 0] + c[..., 2] <= 7.5 + 1e-5)
     # The arena walls are always there.
     np.testing.assert_allclose(scenes.segments[:, :4], np.broadcast_to(np.array(arena_walls(8.0, 8.0)), (N, 4, 4)))
+
+
+def test_randomised_rooms_are_symmetries_of_the_layout(crowded, sample_scenes):
+    """train-rooms: interior walls appear under the 8 symmetries of the square arena, never elsewhere,
+    and never as eval-1's layout; the arena walls stay."""
+    spec = PRESETS["train-rooms"]
+    data = scenarios.to_data(spec, crowded.params)
+    scenes = jax.device_get(sample_scenes(jax.random.split(jax.random.PRNGKey(4), N), data))
+    inner = np.asarray(spec.segments, np.float64).reshape(-1, 2, 2)
+
+    def canon(xy):  # Order-free form of a set of segments.
+        return tuple(sorted(tuple(sorted(map(tuple, np.round(np.asarray(s, np.float64), 4).tolist()))) for s in xy))
+
+    variants = set()
+    for swap in (False, True):
+        for fx in (False, True):
+            for fy in (False, True):
+                v = (inner[..., ::-1] if swap else inner).copy()
+                v[..., 0] = 8.0 - v[..., 0] if fx else v[..., 0]
+                v[..., 1] = 8.0 - v[..., 1] if fy else v[..., 1]
+                variants.add(canon(v))
+    assert len(variants) == 8
+    n_walls = 4 + len(spec.segments)
+    seen = set()
+    for i in range(N):
+        np.testing.assert_allclose(scenes.segments[i, :4], np.array(arena_walls(8.0, 8.0)), atol=1e-6)
+        got = canon(scenes.segments[i, 4:n_walls].reshape(-1, 2, 2))
+        assert got in variants
+        seen.add(got)
+    assert len(seen) == 8  # 256 copies see every variant.
+    eval1 = canon(np.asarray(PRESETS["eval-1"].segments).reshape(-1, 2, 2))
+    assert eval1 not in variants
 
 
 def test_sample_scene_fixed_layout_is_the_preset(crowded, sample_scenes):

@@ -116,6 +116,15 @@ PRESETS: dict[str, ScenarioSpec] = {
     "train-crowded": ScenarioSpec(
         "train-crowded", discs=_CROWDED_DISCS, boxes=_CROWDED_BOXES, num_peds=6, randomize=True
     ),
+    # Structured layouts for training (not eval-1's): a wall across the arena and one up from it,
+    # with 1.2 m doorways, joining three rooms; randomised, it also appears mirrored or rotated.
+    "train-rooms": ScenarioSpec(
+        "train-rooms",
+        segments=((0.0, 3.0, 5.0, 3.0), (6.2, 3.0, 8.0, 3.0), (3.4, 3.0, 3.4, 5.6), (3.4, 6.8, 3.4, 8.0)),
+        discs=((1.5, 1.5, 0.3), (6.5, 5.5, 0.3)),
+        num_peds=3,
+        randomize=True,
+    ),
     "eval-1": ScenarioSpec(
         "eval-1",
         # Two interior walls with doorways make three rooms joined by 1.2 m gaps.
@@ -299,18 +308,35 @@ def _randomize_centres(key, data: ScenarioData, tries: int = 16) -> tuple[jax.Ar
     return discs.at[:, :2].set(xy[:n_d]), boxes.at[:, :2].set(xy[n_d:])
 
 
+def _symmetry(key, walls: jax.Array, bounds: jax.Array) -> jax.Array:
+    """Interior walls (rows 4:) under a random symmetry of the arena: mirror x, mirror y and, for a
+    square arena, a swap of the axes (8 variants). Rows 0:4, the arena's own walls, are kept."""
+    u = fastrand.uniform(key, (3,))
+    lo, hi = bounds[:2], bounds[2:]
+    xy = walls[4:].reshape(-1, 2, 2)  # (segments, endpoints, xy)
+    square = jnp.abs((hi[0] - lo[0]) - (hi[1] - lo[1])) < 1e-6
+    rel = xy - lo
+    rel = jnp.where((u[2] < 0.5) & square, rel[..., ::-1], rel)
+    flip = jnp.stack([u[0] < 0.5, u[1] < 0.5])
+    xy = jnp.where(flip, hi - rel, lo + rel)
+    return jnp.concatenate([walls[:4], xy.reshape(-1, 4)])
+
+
 def sample_scene(key: jax.Array, data: ScenarioData, randomize_layouts: bool = True) -> Scene:
-    """One scene of the scenario: the fixed layout, or centres redrawn when `data.randomize`.
+    """One scene of the scenario: the fixed layout, or, when `data.randomize`, disc and box centres
+    redrawn and interior walls mirrored / rotated by a random symmetry of the arena.
 
     `randomize_layouts` (static) compiles the randomisation path at all; without it, `data.randomize`
     is ignored and the fixed layout is returned.
     """
-    discs, boxes = data.discs, data.boxes
+    discs, boxes, walls = data.discs, data.boxes, data.walls
     if randomize_layouts:
         r_discs, r_boxes = _randomize_centres(key, data)
         discs = jnp.where(data.randomize, r_discs, discs)
         boxes = jnp.where(data.randomize, r_boxes, boxes)
-    segments = jnp.concatenate([data.walls, _box_edges(boxes)])
+        if walls.shape[0] > 4:
+            walls = jnp.where(data.randomize, _symmetry(fastrand.split(key, 1)[0], walls, data.bounds), walls)
+    segments = jnp.concatenate([walls, _box_edges(boxes)])
     seg_mask = jnp.concatenate([data.wall_mask, jnp.repeat(data.box_mask, 4)])
     return Scene(segments=segments, segment_mask=seg_mask, circles=discs, circle_mask=data.disc_mask,
                  bounds=data.bounds, boxes=boxes, box_mask=data.box_mask)

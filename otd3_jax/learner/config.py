@@ -92,8 +92,10 @@ class TrainConfig:
     """Everything a run needs; saved as `config.yaml` in the run directory."""
 
     algo: str = "otd3"
-    scenario: str = "train-crowded"  # Preset or YAML path; with a curriculum, its second stage.
-    eval_scenario: str = ""  # Default: the training scenario.
+    # Preset or YAML path; with a curriculum, its second stage. A mixture "a+b" splits the copies
+    # evenly between scenarios a and b (copy i trains in the (i mod 2)-th).
+    scenario: str = "train-crowded"
+    eval_scenario: str = ""  # Default: the (first) training scenario.
     seed: int = 0
     num_seeds: int = 1  # Seeds trained at once, vmapped in one program.
     num_envs: int = 256
@@ -113,6 +115,16 @@ class TrainConfig:
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     her: HerConfig = field(default_factory=HerConfig)
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+
+
+def scenario_names(scenario: str) -> list[str]:
+    """The scenarios of a `scenario` value: one name or path, or a mixture "a+b+..."."""
+    return [s for s in scenario.split("+")]
+
+
+def eval_scenario_of(cfg: "TrainConfig") -> str:
+    """The scenario evaluated during training: `eval_scenario`, else the first training scenario."""
+    return cfg.eval_scenario or scenario_names(cfg.scenario)[0]
 
 
 def preset(algo: str) -> TrainConfig:
@@ -144,6 +156,7 @@ def _check(name: str, ok: bool, allowed: str, value: Any) -> None:
 def validate(cfg: TrainConfig) -> TrainConfig:
     """Range checks with messages naming the value and the allowed range."""
     _check("algo", cfg.algo in ALGOS, f"one of {ALGOS}", cfg.algo)
+    _check("scenario", all(scenario_names(cfg.scenario)), "a scenario name or path, or a mixture 'a+b'", cfg.scenario)
     _check("num_envs", cfg.num_envs >= 1, ">= 1", cfg.num_envs)
     _check("num_seeds", cfg.num_seeds >= 1, ">= 1", cfg.num_seeds)
     _check("total_steps", cfg.total_steps >= cfg.num_envs, f">= num_envs ({cfg.num_envs})", cfg.total_steps)

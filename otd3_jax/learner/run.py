@@ -132,7 +132,7 @@ def _finite(tree) -> bool:
 
 
 def default_run_dir(cfg: C.TrainConfig) -> str:
-    scen = os.path.splitext(os.path.basename(cfg.scenario))[0]
+    scen = "+".join(os.path.splitext(os.path.basename(n))[0] for n in C.scenario_names(cfg.scenario))
     return os.path.join("runs", f"{cfg.algo}-{scen}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
 
 
@@ -205,9 +205,12 @@ def run(cfg: C.TrainConfig, log=print) -> dict[str, Any]:
         dt = time.perf_counter() - t0
         if compile_s is None:
             compile_s = dt
-        row = T.summarize({k: np.sum(v) for k, v in m.items()}) if S == 1 else {
-            k: float(np.mean([T.summarize({kk: vv[s] for kk, vv in m.items()})[k] for s in range(S)]))
-            for k in T.summarize({kk: vv[0] for kk, vv in m.items()})}
+        if S == 1:
+            row = T.summarize({k: np.sum(v) for k, v in m.items()})
+        else:  # Mean over seeds, and every seed's value under "per_seed" (for bands in figures).
+            seeds = [T.summarize({k: np.sum(v[s]) for k, v in m.items()}) for s in range(S)]
+            row = {k: float(np.mean([r[k] for r in seeds])) for k in seeds[0]}
+            per_seed = {k: [float(r[k]) for r in seeds] for k in seeds[0]}
         if not (math.isfinite(row["training/critic_loss"]) and math.isfinite(row["training/actor_loss"])
                 and _finite(ts.params)):
             bar.close()
@@ -224,8 +227,13 @@ def run(cfg: C.TrainConfig, log=print) -> dict[str, Any]:
                     "time_s": time.perf_counter() - t_start})
         last_chunk = i == n_chunks - 1
         if (cfg.eval_every and (i + 1) % cfg.eval_every == 0) or last_chunk:
-            last_eval = mean(jax.device_get(evaluate(ts.params, jax.random.split(ev_key, S) if S > 1 else ev_key)))
+            ev = jax.device_get(evaluate(ts.params, jax.random.split(ev_key, S) if S > 1 else ev_key))
+            last_eval = mean(ev)
             row.update({f"eval/{k}": v for k, v in last_eval.items()})
+            if S > 1:
+                per_seed.update({f"eval/{k}": [float(x) for x in np.ravel(v)] for k, v in ev.items()})
+        if S > 1:
+            row["per_seed"] = per_seed
         with open(metrics_path, "a") as f:
             f.write(json.dumps(row) + "\n")
         for k, v in row.items():
@@ -240,7 +248,7 @@ def run(cfg: C.TrainConfig, log=print) -> dict[str, Any]:
     writer.close()
     policy_dir = save_policy(run_dir, ts.params, cfg)
     log(f"compile+first chunk: {compile_s:.1f}s, total wall time {time.perf_counter() - t_start:.1f}s")
-    log(f"final evaluation on {cfg.eval_scenario or cfg.scenario} (deterministic policy, {cfg.eval_envs} copies x "
+    log(f"final evaluation on {C.eval_scenario_of(cfg)} (deterministic policy, {cfg.eval_envs} copies x "
         f"{cfg.eval_steps} steps): success_rate={last_eval.get('success_rate', float('nan')):.3f} "
         f"collision_rate={last_eval.get('collision_rate', float('nan')):.3f} "
         f"timeout_rate={last_eval.get('timeout_rate', float('nan')):.3f} goals={last_eval.get('goals', 0):.0f}")

@@ -20,6 +20,7 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -27,7 +28,7 @@ from otd3_jax import env as E
 from otd3_jax.env.scenarios import get_spec, to_data
 from otd3_jax.learner import buffer as B
 from otd3_jax.learner import losses as L
-from otd3_jax.learner.config import TrainConfig, env_kwargs, validate
+from otd3_jax.learner.config import TrainConfig, env_kwargs, eval_scenario_of, scenario_names, validate
 from otd3_jax.learner.networks import Actor, QNetwork, TwinCritic, twist_table
 from otd3_jax.learner.relabel import GoalFns, relabel_batch
 
@@ -88,10 +89,10 @@ def _state_sharding(mesh, ts: "TrainState"):
 def build_env(cfg: TrainConfig, scenario: str):
     """The env for a scenario, padded to fit every scenario the run uses (training, curriculum,
     evaluation), so that switching between them never recompiles."""
-    used = {cfg.scenario, cfg.eval_scenario or cfg.scenario}
+    used = {*scenario_names(cfg.scenario), eval_scenario_of(cfg)}
     if cfg.curriculum.enabled:
         used.add(cfg.curriculum.first)
-    return E.make(scenario, share_with=tuple(sorted(used)), **env_kwargs(cfg))
+    return E.make(scenario_names(scenario)[0], share_with=tuple(sorted(used)), **env_kwargs(cfg))
 
 
 def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Trainer:
@@ -109,7 +110,7 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         raise ValueError(f"num_envs={cfg.num_envs} and learner.batch_size={cfg.learner.batch_size} must be "
                          f"divisible by the number of devices ({ndev})")
     env = build_env(cfg, cfg.scenario) if env is None else env
-    eval_env = (build_env(cfg, cfg.eval_scenario or cfg.scenario) if eval_env is None and hasattr(env, "scenario")
+    eval_env = (build_env(cfg, eval_scenario_of(cfg)) if eval_env is None and hasattr(env, "scenario")
                 else (eval_env or env))
     ours = hasattr(env, "reset_with")
     N, D, A = cfg.num_envs, env.observation_size, env.action_size
@@ -120,10 +121,18 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         raise ValueError(f"her.strategy={cfg.her.strategy!r} needs an env with goal functions")
     fns = GoalFns(env.achieved_goal, env.relabel, env.relabel_transition) if her else None
     columns = B.columns_for(cfg.buffer_size, N)
-    if cfg.curriculum.enabled and ours:
-        stages = (to_data(get_spec(cfg.curriculum.first), env.params), env.scenario)
+    if ours:  # Scenario data per copy (N, ...): a mixture assigns copy i to scenario i mod k.
+        def per_copy(names):
+            datas = [to_data(get_spec(n), env.params) for n in names]
+            idx = np.arange(N) % len(datas)
+            return jax.tree.map(lambda *xs: jnp.stack(xs)[idx], *datas)
+
+        stages = (per_copy([cfg.curriculum.first]),) if cfg.curriculum.enabled else ()
+        stages += (per_copy(scenario_names(cfg.scenario)),)
     else:
-        stages = (env.scenario,) if ours else (None,)
+        if len(scenario_names(cfg.scenario)) > 1:
+            raise ValueError(f"scenario={cfg.scenario!r}: a mixture needs our env")
+        stages = (None,)
 
     # NETWORKS AND OPTIMIZERS
     hidden = tuple(lc.hidden)
@@ -158,7 +167,7 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
     def reset_envs(key, scenario):
         if not ours:
             return jax.vmap(env.reset)(jax.random.split(key, N))
-        return jax.vmap(lambda k: env.reset_with(k, scenario))(jax.random.split(key, N))
+        return jax.vmap(env.reset_with)(jax.random.split(key, N), scenario)
 
     def init(key) -> TrainState:
         k_p, k_e, key = jax.random.split(key, 3)

@@ -1,0 +1,148 @@
+"""The figures: training curves, comparison bars, paths and velocity profiles, written as readable PNGs."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from PIL import Image
+
+from otd3_jax import env as E
+from otd3_jax import figures
+
+EMPTY = E.ScenarioSpec("empty", arena=(8.0, 8.0))  # Walls only.
+
+
+def _to_goal(env):
+    """Drive straight at the goal (body frame), no rotation."""
+    g = env.layout.goal_block.start
+
+    def policy(params, obs):
+        c, s = obs[..., g + 3], obs[..., g + 4]  # cos e, sin e: goal bearing in the robot frame.
+        return jnp.stack([c, s, jnp.zeros_like(c)], -1)
+
+    return policy
+
+
+def _png(path) -> np.ndarray:
+    with Image.open(path) as im:
+        assert im.format == "PNG"
+        rgb = np.asarray(im.convert("RGB"))
+    assert rgb.std() > 0  # Not blank.
+    return rgb
+
+
+def _write_run(folder, rows) -> str:
+    folder.mkdir()
+    with open(folder / "metrics.jsonl", "w") as f:
+        for r in rows:
+            f.write(json.dumps(r) + "\n")
+    return str(folder)
+
+
+def _rows(n: int, seeds: int, dqn: bool = False) -> list[dict]:
+    rng = np.random.default_rng(seeds)
+    out = []
+    for i in range(n):
+        per = {"training/actor_loss": list(np.zeros(seeds) if dqn else 1.0 / (i + 1) + rng.random(seeds)),
+               "training/critic_loss": list(10.0 / (i + 1) + rng.random(seeds)),
+               "training/avg_reward": list(-5.0 + i + rng.random(seeds)),
+               "training/success_rate": list(np.clip(i / n + 0.1 * rng.random(seeds), 0, 1)),
+               "training/collision_rate": list(np.clip(1 - i / n - 0.1 * rng.random(seeds), 0, 1))}
+        row = {k: float(np.mean(v)) for k, v in per.items()}
+        row["env_steps"] = (i + 1) * 1000
+        if i % 3 == 2:
+            row["eval/success_rate"] = i / n
+            per["eval/success_rate"] = [i / n] * seeds
+        if dqn:
+            del row["training/actor_loss"]
+        if seeds > 1:
+            row["per_seed"] = per
+        out.append(row)
+    return out
+
+
+def test_training_curves_with_seed_bands_and_a_dqn_run(tmp_path):
+    runs = {"otd3": _write_run(tmp_path / "a", _rows(12, seeds=3)),
+            "td3": _write_run(tmp_path / "b", _rows(12, seeds=1)),
+            "dqn": _write_run(tmp_path / "c", _rows(8, seeds=1, dqn=True))}
+    out = figures.training_curves(runs, str(tmp_path / "figs" / "curves.png"))
+    img = _png(out)
+    assert img.shape == (8 * figures.DPI, 12 * figures.DPI, 3)
+    # The fixed colours appear: O-TD3 blue, TD3 orange, DQN green.
+    for hex_ in ("#1f77b4", "#ff7f0e", "#2ca02c"):
+        rgb = np.array([int(hex_[i:i + 2], 16) for i in (1, 3, 5)])
+        assert np.any(np.all(np.abs(img.astype(int) - rgb) <= 2, axis=-1)), hex_
+
+
+def test_training_curves_missing_or_empty_metrics_raise(tmp_path):
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "metrics.jsonl").write_text("\n")
+    with pytest.raises(ValueError, match="empty"):
+        figures.training_curves({"x": str(tmp_path / "empty")}, str(tmp_path / "x.png"))
+    with pytest.raises(ValueError, match="nowhere"):
+        figures.training_curves({"x": str(tmp_path / "nowhere")}, str(tmp_path / "x.png"))
+
+
+def test_label_colors_are_fixed_per_algorithm_and_distinct():
+    c = figures.label_colors(["mine", "dqn", "O-TD3", "td3 (5 seeds)", "otd3 lr=1e-3"])
+    assert c["O-TD3"] == "#1f77b4" and c["td3 (5 seeds)"] == "#ff7f0e" and c["dqn"] == "#2ca02c"
+    assert len(set(c.values())) == 5
+
+
+def test_comparison_bars_with_nans_and_paper_values(tmp_path):
+    nan = math.nan
+    full = {"success_rate": (0.9, 0.05), "time_to_goal_s": (12.0, 1.5)}
+    results = {"eval-1": {"otd3": full, "dqn": {"success_rate": (0.0, nan), "time_to_goal_s": (nan, nan)}},
+               "eval-2": {"otd3": {"success_rate": (0.7, nan), "time_to_goal_s": (15.0, nan)}, "dqn": full}}
+    paper = {"eval-1": {"O-TD3": (0.95, 10.0), "DQN": (0.6, 20.0)}, "eval-3": {"O-TD3": (0.8, 14.0)}}
+    for name, p in (("plain.png", None), ("paper.png", paper)):
+        out = figures.comparison_bars(results, str(tmp_path / name), paper=p)
+        img = _png(out)
+        assert img.shape[0] == round(4.8 * figures.DPI) and img.shape[1] >= 10 * figures.DPI
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    env = E.make(EMPTY, share_with=(), num_beams=36, obs_bins=12)
+    goals, rolls = figures.trajectories(env, {"otd3": (None, _to_goal(env))}, env.scenario, jax.random.PRNGKey(3),
+                                        n_goals=3, steps=48)
+    return env, goals, rolls
+
+
+def test_trajectories_share_goals_and_reach_them(rollout):
+    env, goals, rolls = rollout
+    assert goals.shape == (3, 2) and isinstance(goals, np.ndarray)
+    st = rolls["otd3"]
+    assert isinstance(st.pipeline_state.pose, np.ndarray) and st.pipeline_state.pose.shape == (49, 3)
+    reached = np.nonzero(st.metrics["goals"] > 0)[0]
+    assert len(reached) >= 1
+    # The first goal reached is the first of the list (the arrival is checked on the stepped pose).
+    pos = np.asarray(env.achieved_goal(st.info["last_obs"][reached[0]]))
+    assert np.linalg.norm(pos - goals[0]) < env.params.goal_radius
+
+
+def test_paths_and_profiles_png(rollout, tmp_path):
+    env, goals, rolls = rollout
+    # A second label with the same rollout, a respawn jump spliced in: the path must break, not crash.
+    other = jax.tree.map(np.copy, rolls["otd3"])
+    other.pipeline_state.pose[30:, :2] += 3.0
+    out = figures.paths_and_profiles(env, goals, {"otd3": rolls["otd3"], "td3": other},
+                                     str(tmp_path / "sub" / "paths.png"), title="empty arena")
+    img = _png(out)
+    assert img.shape == (round(6.5 * figures.DPI), 13 * figures.DPI, 3)
+
+
+def test_paths_break_at_collisions_and_jumps():
+    pos = np.array([[0.0, 0.0], [0.1, 0.0], [5.0, 5.0], [5.1, 5.0], [9.0, 0.0]])  # Respawn at 2, jump at 4.
+    hit = pos.copy()
+    hit[2] = [0.2, 0.0]  # The impact, next to where the robot was; the state holds the respawned pose.
+    collided = np.array([False, False, True, False, False])
+    xy = figures._path_xy(pos, hit, collided, jump=1.0)
+    assert np.allclose(xy[:2], pos[:2]) and np.allclose(xy[2], hit[2])  # The path runs up to the impact.
+    breaks = np.nonzero(np.isnan(xy[:, 0]))[0]
+    assert breaks.tolist() == [3, 6] and len(xy) == 8
