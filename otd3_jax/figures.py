@@ -53,6 +53,8 @@ _FAMILY_COLORS = {"otd3": "#1f77b4", "td3": "#ff7f0e", "dqn": "#2ca02c"}
 # Red comes last: collisions are drawn in red.
 _OTHER_COLORS = ("#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f", "#d62728")
 _C = viewer._C  # noqa: SLF001  (the viewer's object colours, so GIFs and figures agree)
+# Goals and pedestrians in neutral colours here: the viewer's green and orange are policy colours.
+_GOAL, _GOAL_EDGE, _PED = "#edc948", "#5a4a00", "#9a9a9a"
 
 
 # ---------------------------------------------------------------------------------- common
@@ -131,8 +133,10 @@ def _num(v: Any) -> float:
     return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else math.nan
 
 
-def _series(rows: list[dict[str, Any]], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """(x (T,), mean (T,), per-seed values (T, S) or None) of one key, rows without it dropped."""
+def _series(rows: list[dict[str, Any]], key: str, drop_zero: bool = False
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(x (T,), mean (T,), per-seed values (T, S) or None) of one key, rows without it (or where
+    it is exactly 0, with `drop_zero`) dropped."""
     x = np.array([_num(r["env_steps"]) for r in rows])
     y = np.array([_num(r.get(key)) for r in rows])
     per = [r.get("per_seed", {}).get(key) if isinstance(r.get("per_seed"), dict) else None for r in rows]
@@ -140,7 +144,7 @@ def _series(rows: list[dict[str, Any]], key: str) -> tuple[np.ndarray, np.ndarra
     seeds = None
     if len(sizes) == 1 and (s := sizes.pop()) > 1:
         seeds = np.array([[_num(v) for v in p] if isinstance(p, list) else [math.nan] * s for p in per])
-    ok = np.isfinite(y)
+    ok = np.isfinite(y) & ((y != 0) if drop_zero else True)
     return x[ok], y[ok], None if seeds is None else seeds[ok]
 
 
@@ -182,8 +186,9 @@ def training_curves(runs: dict[str, str], path: str) -> str:
     periodic deterministic evaluation's success rate (dotted, markers) when logged; all against
     environment transitions per seed. Lines are trailing moving averages over `SMOOTH` logged
     points; a multi-seed run (rows with "per_seed") is drawn as its mean over seeds with a shaded
-    min–max band of the (equally smoothed) seeds. A label whose actor loss is missing or always 0
-    (DQN) is left out of the actor-loss panel.
+    min–max band of the (equally smoothed) seeds. Losses of exactly 0 mean no update happened
+    (before learning starts; DQN's actor loss) and are not drawn, so DQN is absent from the
+    actor-loss panel.
 
     Args:
       runs: {label: run directory holding metrics.jsonl (or the .jsonl path itself)}.
@@ -204,10 +209,10 @@ def training_curves(runs: dict[str, str], path: str) -> str:
     critic_vals = [np.zeros(0)]
     for label, rows in data.items():
         c = colors[label]
-        x, y, seeds = _series(rows, "training/actor_loss")
-        if len(y) and np.any(y != 0):
+        x, y, seeds = _series(rows, "training/actor_loss", drop_zero=True)
+        if len(y):
             _curve(ax_a, x, y, seeds, c)
-        x, y, seeds = _series(rows, "training/critic_loss")
+        x, y, seeds = _series(rows, "training/critic_loss", drop_zero=True)
         if len(y):
             critic_vals.append(_curve(ax_c, x, y, seeds, c))
         x, y, seeds = _series(rows, "training/avg_reward")
@@ -313,8 +318,8 @@ def comparison_bars(
                         if math.isfinite(h):
                             ax.errorbar(xo, m * scale, yerr=h * scale, fmt="none", ecolor="black", elinewidth=1,
                                         capsize=3, zorder=3)
-                    else:
-                        ax.text(xo, 0.0, "n/a", rotation=90, ha="center", va="bottom", fontsize=7, color="grey")
+                    if not (math.isfinite(m) and m != 0):  # A zero-height or missing bar looks like an empty slot.
+                        ax.text(xo, 0.0, "0" if m == 0 else "n/a", ha="center", va="bottom", fontsize=8, color="grey")
                 pv = ref.get(sc, {}).get(lab)
                 if pv is not None and math.isfinite(pv[idx]):
                     ax.bar(x + slot * 0.225, pv[idx] * scale, width, facecolor="none", edgecolor=colors[lab],
@@ -413,7 +418,7 @@ def _draw_scene(ax: Axes, fr: viewer.Frame, ped_radius: float) -> None:
         ax.add_collection(PatchCollection([Circle(c[:2], c[2]) for c in fr.circles], fc=_C["disc"], ec=_C["wall"],
                                           lw=1.0, zorder=3))
     if len(fr.ped_pos):
-        ax.add_collection(PatchCollection([Circle(p, ped_radius) for p in fr.ped_pos], fc="none", ec=_C["ped"],
+        ax.add_collection(PatchCollection([Circle(p, ped_radius) for p in fr.ped_pos], fc="none", ec=_PED,
                                           lw=1.2, ls="--", zorder=3))
     ax.set_xlim(xmin - 0.3, xmax + 0.3)
     ax.set_ylim(ymin - 0.3, ymax + 0.3)
@@ -457,10 +462,10 @@ def paths_and_profiles(env: NavEnv, goals: np.ndarray, rollouts: dict[str, State
     first = jax.tree.map(lambda x: np.asarray(x)[0], rollouts[labels[0]])
     _draw_scene(ax, viewer.to_frame(first), p.ped_radius)
     for i, g in enumerate(goals):
-        ax.add_patch(Circle(g, p.goal_radius, fill=False, ls="--", ec=_C["goal"], lw=1.0, zorder=4))
-        ax.plot(*g, marker="*", ms=15, color=_C["goal"], mec="#2d5e28", ls="none", zorder=5)
+        ax.add_patch(Circle(g, p.goal_radius, fill=False, ls="--", ec=_GOAL_EDGE, lw=0.8, zorder=4))
+        ax.plot(*g, marker="*", ms=16, color=_GOAL, mec=_GOAL_EDGE, ls="none", zorder=5)
         ax.annotate(str(i + 1), g, xytext=(7, 7), textcoords="offset points", fontsize=11, fontweight="bold",
-                    color="#2d5e28", zorder=9)
+                    color="black", zorder=9)
     start = np.asarray(first.pipeline_state.pose[:2])
     ax.plot(*start, marker="s", ms=9, mfc="white", mec="black", ls="none", zorder=8)
 
@@ -498,11 +503,11 @@ def paths_and_profiles(env: NavEnv, goals: np.ndarray, rollouts: dict[str, State
     prof[-1].set_xlabel("time (s)")
     handles = [Line2D([], [], color=colors[k], lw=2, label=k) for k in labels]
     handles += [Line2D([], [], marker="s", ms=8, mfc="white", mec="black", ls="none", label="start"),
-                Line2D([], [], marker="*", ms=13, color=_C["goal"], mec="#2d5e28", ls="none", label="goal (in order)"),
+                Line2D([], [], marker="*", ms=13, color=_GOAL, mec=_GOAL_EDGE, ls="none", label="goal (in order)"),
                 Line2D([], [], marker="o", ms=7, mfc="#bbbbbb", mec="black", ls="none", label="goal reached"),
                 Line2D([], [], marker="x", ms=8, mew=2, color=_C["crash"], ls="none", label="collision (respawn)")]
     if len(viewer.to_frame(first).ped_pos):
-        handles.append(Line2D([], [], marker="o", ms=9, mfc="none", mec=_C["ped"], ls="none",
+        handles.append(Line2D([], [], marker="o", ms=9, mfc="none", mec=_PED, ls="none",
                               label="pedestrian at t = 0"))
     fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 8), fontsize=9, frameon=False)
     if title:

@@ -70,6 +70,13 @@ def test_training_curves_with_seed_bands_and_a_dqn_run(tmp_path):
     runs = {"otd3": _write_run(tmp_path / "a", _rows(12, seeds=3)),
             "td3": _write_run(tmp_path / "b", _rows(12, seeds=1)),
             "dqn": _write_run(tmp_path / "c", _rows(8, seeds=1, dqn=True))}
+    # What the panels draw: the mean and every seed of a multi-seed run; nothing for DQN's actor loss.
+    x, y, seeds = figures._series(figures._read_metrics(runs["otd3"]), "training/critic_loss")
+    assert x.shape == y.shape == (12,) and seeds.shape == (12, 3)
+    assert np.allclose(seeds.mean(1), y)
+    dqn_rows = figures._read_metrics(runs["dqn"])
+    dqn_rows[0]["training/actor_loss"] = 0.0  # Logged as 0 rather than left out: still no update.
+    assert len(figures._series(dqn_rows, "training/actor_loss", drop_zero=True)[1]) == 0
     out = figures.training_curves(runs, str(tmp_path / "figs" / "curves.png"))
     img = _png(out)
     assert img.shape == (8 * figures.DPI, 12 * figures.DPI, 3)
@@ -146,3 +153,22 @@ def test_paths_break_at_collisions_and_jumps():
     assert np.allclose(xy[:2], pos[:2]) and np.allclose(xy[2], hit[2])  # The path runs up to the impact.
     breaks = np.nonzero(np.isnan(xy[:, 0]))[0]
     assert breaks.tolist() == [3, 6] and len(xy) == 8
+
+
+def test_policy_gifs_on_a_saved_tiny_policy(tmp_path):
+    """A saved 2-seed policy (zero weights: no training needed) through the whole GIF path."""
+    from otd3_jax.learner import train as T
+    from otd3_jax.learner.config import parse_overrides
+    from otd3_jax.learner.run import save_policy
+
+    cfg = parse_overrides(["algo=td3", "num_seeds=2", "scenario=eval-2", "env.num_beams=36", "env.obs_bins=12",
+                           "learner.hidden=[8,8]", "num_envs=4", "buffer_size=64", "progress=false"])
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    shapes = jax.eval_shape(jax.vmap(T.make_trainer(cfg).init), keys).params
+    save_policy(str(tmp_path / "run"), jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes), cfg)
+    out = figures.policy_gifs({"td3 (2 seeds)": str(tmp_path / "run")}, ["eval-2"], str(tmp_path / "gifs"), steps=4)
+    folder = tmp_path / "gifs" / "eval-2"
+    assert out == [str(folder / "td3_2_seeds.gif"), str(folder / "paths.png")]
+    with Image.open(out[0]) as im:
+        assert im.n_frames == 5
+    _png(out[1])

@@ -35,6 +35,8 @@ class EnvConfig:
     episode_time: float = 60.0  # s simulated per goal attempt (D2).
     safety_filter: bool = False  # D6; on in the otd3 preset.
     safety_margin: float = 0.05
+    # Reward coefficients (D4) to change, by `RewardCoefs` field name: env.reward.near_threshold=0.4.
+    reward: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -239,5 +241,7 @@ def from_yaml(path: str) -> TrainConfig:
 
 
 def env_kwargs(cfg: TrainConfig) -> dict[str, Any]:
-    """Keyword arguments for `otd3_jax.env.make`."""
-    return dataclasses.asdict(cfg.env)
+    """Keyword arguments for `otd3_jax.env.make` (reward coefficients as `reward_<name>`)."""
+    kw = dataclasses.asdict(cfg.env)
+    kw.update({f"reward_{k}": float(v) for k, v in kw.pop("reward").items()})
+    return kw

@@ -1,0 +1,295 @@
+"""Reproduce the paper's comparison (Table 2, Figs. 6–15): train O-TD3, TD3 and DQN and the O-TD3
+ablations, evaluate them all with the protocol of SPEC §4 and write a report folder.
+
+    python -m experiments.reproduce                     # full: 3 seeds per config, ablations (hours on 2 cores)
+    python -m experiments.reproduce quick=true          # a first look in minutes (1 seed, short runs, no ablations)
+    python -m experiments.reproduce seeds=5 out_dir=reports/five ablations=false
+    python -m experiments.reproduce only=[otd3,td3]     # a subset of the configurations
+
+Keys: quick, seeds, total_steps and num_envs (per seed; default from the mode), ablations, only (names
+from CONFIGS), targets / copies / eval_seed (evaluation), out_dir (default reports/<time>), gifs.
+
+Every configuration trains all its seeds vmapped in one compiled program (`num_seeds`), on the same
+budget, the paper's curriculum (`train-static`, then the training mixture) and the same observation;
+the presets differ only where SPEC §5 says they do. A configuration whose `policy/` already exists
+under <out_dir>/runs/ is not retrained (rerun the command to finish an interrupted report).
+
+The report folder: `report.md` (our table beside the paper's Table 2, the ablations, wall times,
+machine), `<scenario>/table.md|csv` per evaluation scenario, `figures/*.png` (training curves,
+success and time per algorithm, paths and velocity profiles) and `figures/<scenario>/<label>.gif`
+(`O-TD3.gif`, `TD3.gif`, `DQN.gif`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+
+# Settings every configuration shares (on top of its preset): the paper's curriculum, our training
+# scenario mixture and observation. Why each: README "Reproducing the paper".
+COMMON = [
+    "curriculum.enabled=true",
+    "scenario=train-crowded+train-rooms",
+    "env.lidar_history=1",
+    "eval_scenario=eval-3",
+    "checkpoint_every=8",
+    "checkpoint_buffer=false",
+]
+MAIN = {
+    "otd3": ["algo=otd3"],
+    "td3": ["algo=td3"],
+    "dqn": ["algo=dqn"],
+}
+ABLATIONS = {
+    "otd3-no-her": ["algo=otd3", "her.strategy=none"],
+    "otd3-no-filter": ["algo=otd3", "env.safety_filter=false"],
+    "otd3-td3-hparams": ["algo=otd3", "learner.batch_size=256", "learner.actor_lr=3e-4", "learner.critic_lr=3e-4",
+                         "learner.tau=0.005"],
+    "otd3-her-future": ["algo=otd3", "her.strategy=future", "her.k=4"],
+    "otd3-no-history": ["algo=otd3", "env.lidar_history=0"],
+    "otd3-no-rooms": ["algo=otd3", "scenario=train-crowded"],
+}
+CONFIGS = {**MAIN, **ABLATIONS}
+LABELS = {"otd3": "O-TD3", "td3": "TD3", "dqn": "DQN"}
+EVAL = ("eval-1", "eval-2", "eval-3")
+# The paper's Table 2: (success fraction, mean time to goal in s).
+PAPER = {
+    "eval-1": {"O-TD3": (0.69, 8.6), "TD3": (0.66, 16.46), "DQN": (0.64, 10.15)},
+    "eval-2": {"O-TD3": (0.92, 11.303), "TD3": (0.83, 17.4), "DQN": (0.81, 14.12)},
+    "eval-3": {"O-TD3": (0.81, 24.82), "TD3": (0.64, 43.8), "DQN": (0.72, 22.975)},
+}
+# Per-seed budgets. Full: sized so that one seed stays under 15 min of wall time on the 2-core CPU
+# when 3 seeds share the program (README); quick: a first look.
+FULL = dict(total_steps=3_000_000, num_envs=256, targets=100, copies=16, seeds=3)
+QUICK = dict(total_steps=200_000, num_envs=128, targets=20, copies=8, seeds=1)
+
+
+@dataclass
+class ReproConfig:
+    quick: bool = False
+    seeds: int = 0  # 0: the mode's default.
+    total_steps: int = 0
+    num_envs: int = 0
+    ablations: bool | None = None  # None: on in full mode, off in quick mode.
+    ablation_seeds: int = 0  # Seeds per ablation (0: as many as `seeds`).
+    only: list[str] = field(default_factory=list)
+    targets: int = 0
+    copies: int = 0
+    eval_seed: int = 0
+    out_dir: str = ""
+    gifs: bool = True
+
+
+def parse(argv: list[str]) -> ReproConfig:
+    """ReproConfig from key=value overrides, defaults resolved from the mode; ValueError if bad."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    for a in argv:
+        if "=" not in a or a.startswith("="):
+            raise ValueError(f"argument {a!r} is not of the form key=value")
+    try:
+        cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ReproConfig), OmegaConf.from_dotlist(argv)))
+    except OmegaConfBaseException as e:
+        raise ValueError(f"bad argument: {str(e).splitlines()[0]}") from None
+    mode = QUICK if cfg.quick else FULL
+    for k in ("seeds", "total_steps", "num_envs", "targets", "copies"):
+        v = getattr(cfg, k)
+        if v < 0:
+            raise ValueError(f"{k}={v} is invalid: must be >= 1 (or 0 for the mode's default {mode[k]})")
+        setattr(cfg, k, v or mode[k])
+    if cfg.ablation_seeds < 0:
+        raise ValueError(f"ablation_seeds={cfg.ablation_seeds} is invalid: must be >= 1 (or 0 for seeds={cfg.seeds})")
+    cfg.ablation_seeds = cfg.ablation_seeds or cfg.seeds
+    if cfg.ablations is None:
+        cfg.ablations = not cfg.quick
+    unknown = [n for n in cfg.only if n not in CONFIGS]
+    if unknown:
+        raise ValueError(f"only={unknown}: unknown configuration(s); choose from {sorted(CONFIGS)}")
+    cfg.out_dir = cfg.out_dir or os.path.join("reports", time.strftime("%Y%m%d-%H%M%S"))
+    return cfg
+
+
+def selected(cfg: ReproConfig) -> dict[str, list[str]]:
+    """The configurations to run, by name -> overrides."""
+    names = cfg.only or [*MAIN, *(ABLATIONS if cfg.ablations else [])]
+    return {n: CONFIGS[n] for n in names}
+
+
+def seeds_of(cfg: ReproConfig, name: str) -> int:
+    return cfg.ablation_seeds if name in ABLATIONS else cfg.seeds
+
+
+def train_overrides(cfg: ReproConfig, name: str, extra: list[str]) -> list[str]:
+    """All overrides of one configuration (later ones win)."""
+    return [*COMMON, *extra, f"num_seeds={seeds_of(cfg, name)}", f"total_steps={cfg.total_steps}",
+            f"num_envs={cfg.num_envs}",
+            f"run_dir={os.path.join(cfg.out_dir, 'runs', name)}", "seed=0"]
+
+
+def machine() -> str:
+    """One line naming the machine (CPU model, cores, jax version and backend)."""
+    import jax
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return (f"{cpu}, {os.cpu_count()} cores visible, jax {jax.__version__} on "
+            f"{jax.default_backend()} ({jax.devices()[0].device_kind})")
+
+
+def train_all(cfg: ReproConfig, configs: dict[str, list[str]], log=print) -> dict[str, dict]:
+    """Train each configuration (skipped when its policy exists); returns {name: {"run_dir", "wall_s"}}."""
+    from otd3_jax.learner.config import parse_overrides
+    from otd3_jax.learner.run import run
+
+    out = {}
+    for name, extra in configs.items():
+        tcfg = parse_overrides(train_overrides(cfg, name, extra))  # Every config checked before any training.
+        out[name] = {"cfg": tcfg, "run_dir": tcfg.run_dir}
+    for name, info in out.items():
+        rd = info["run_dir"]
+        wall_file = os.path.join(rd, "wall.json")
+        if os.path.isdir(os.path.join(rd, "policy")) and os.path.exists(wall_file):
+            with open(wall_file) as f:
+                info.update(json.load(f))
+            log(f"[{name}] trained already ({info['wall_s']:.0f} s), skipping")
+            continue
+        seeds = seeds_of(cfg, name)
+        log(f"[{name}] training {seeds} seed(s) x {cfg.total_steps} transitions")
+        t0 = time.perf_counter()
+        run(info["cfg"], log=lambda s: None)
+        wall = time.perf_counter() - t0
+        info["wall_s"] = wall
+        with open(wall_file, "w") as f:
+            json.dump({"wall_s": wall, "seeds": seeds, "total_steps": cfg.total_steps}, f)
+        info["seeds"] = seeds
+        log(f"[{name}] done in {wall:.0f} s ({wall / seeds:.0f} s per seed)")
+    return out
+
+
+def _label(name: str) -> str:
+    return LABELS.get(name, name)
+
+
+def report(cfg: ReproConfig, trained: dict[str, dict], results: dict, machine_line: str, total_s: float) -> str:
+    """report.md: the comparison with Table 2, ablations, wall times, machine."""
+    from otd3_jax.evaluate import table_markdown
+
+    pct = lambda s, k: f"{100 * s[k][0]:.1f} ± {100 * s[k][1]:.1f}" if s[k][1] == s[k][1] else f"{100 * s[k][0]:.1f}"  # noqa: E731
+    sec = lambda s, k: f"{s[k][0]:.2f}" if s[k][0] == s[k][0] else "–"  # noqa: E731
+    lines = [f"# Reproduction report ({'quick' if cfg.quick else 'full'})", "",
+             f"Machine: {machine_line}.", f"Total wall time: {total_s / 60:.1f} min.",
+             f"Each configuration: {cfg.seeds} seed(s) x {cfg.total_steps:,} transitions ({cfg.num_envs} copies), "
+             f"evaluated on {cfg.copies} copies x {cfg.targets} consecutive targets per scenario (seed {cfg.eval_seed}); "
+             "intervals are 95 % Student-t over " + ("seeds." if cfg.seeds > 1 else "copies."), "",
+             "## Success and time to goal beside the paper's Table 2", "",
+             "| scenario | algorithm | ours: success % | paper: success % | ours: time s | paper: time s |",
+             "|---|---|---|---|---|---|"]
+    for scen in EVAL:
+        for name in MAIN:
+            if name not in results.get(scen, {}):
+                continue
+            s = results[scen][name]
+            ps, pt = PAPER[scen][_label(name)]
+            lines.append(f"| {scen} | {_label(name)} | {pct(s, 'success_rate')} | {100 * ps:.0f} | "
+                         f"{sec(s, 'time_to_goal_s')} | {pt} |")
+    abl = [n for n in trained if n in ABLATIONS]
+    if abl:
+        lines += ["", f"## Ablations of O-TD3 (success %; {cfg.ablation_seeds} seed(s) each)", "", "| configuration | " + " | ".join(EVAL) + " |",
+                  "|---" * (len(EVAL) + 1) + "|"]
+        for name in ["otd3", *abl]:
+            if all(name in results.get(s, {}) for s in EVAL):
+                lines.append(f"| {name} | " + " | ".join(pct(results[s][name], "success_rate") for s in EVAL) + " |")
+    lines += ["", "## Training wall time", "", "| configuration | seeds | wall time (all seeds) | per seed |",
+              "|---|---|---|---|"]
+    for name, info in trained.items():
+        s = info.get("seeds", seeds_of(cfg, name))
+        lines.append(f"| {name} | {s} | {info['wall_s'] / 60:.1f} min | {info['wall_s'] / 60 / s:.1f} min |")
+    lines += ["", "## Full tables", ""]
+    for scen in EVAL:
+        if scen in results:
+            lines.append(table_markdown({_label(n): s for n, s in results[scen].items()}, title=scen))
+    lines += ["## Figures", "", "![training curves](figures/training_curves.png)", "",
+              "![success and time](figures/comparison.png)", ""]
+    if abl:
+        lines += ["![ablation training curves](figures/training_curves_ablations.png)", ""]
+    for scen in EVAL:
+        if os.path.exists(os.path.join(cfg.out_dir, "figures", scen, "paths.png")):
+            lines += [f"![{scen} paths and velocities](figures/{scen}/paths.png)", ""]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        print(__doc__)
+        return 0
+    try:
+        cfg = parse(argv)
+        configs = selected(cfg)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    from experiments.evaluate import evaluate_policy
+    from otd3_jax import figures
+    from otd3_jax.evaluate import summarize, write_tables
+
+    t0 = time.perf_counter()
+    os.makedirs(cfg.out_dir, exist_ok=True)
+    mline = machine()
+    print(f"reproduce -> {cfg.out_dir}\nmachine: {mline}\nconfigurations: {', '.join(configs)}")
+    try:
+        trained = train_all(cfg, configs)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+    # EVALUATE every configuration on every evaluation scenario (same keys for all: common random numbers).
+    results: dict[str, dict] = {s: {} for s in EVAL}
+    for name, info in trained.items():
+        res = evaluate_policy(info["run_dir"], list(EVAL), cfg.targets, cfg.copies, cfg.eval_seed,
+                              log=lambda s, n=name: print(f"[{n}] {s}"))
+        for scen in EVAL:
+            results[scen][name] = summarize(res[scen], res["_env"].params.dt)
+    for scen in EVAL:
+        md = write_tables({_label(n): s for n, s in results[scen].items()}, os.path.join(cfg.out_dir, scen),
+                          title=f"{scen}: {cfg.copies} copies x {cfg.targets} targets, mean ± 95% interval")
+        print(md)
+    with open(os.path.join(cfg.out_dir, "results.json"), "w") as f:
+        json.dump({s: {n: {k: list(v) for k, v in r.items()} for n, r in rs.items()} for s, rs in results.items()},
+                  f, indent=1)
+
+    # FIGURES
+    fig_dir = os.path.join(cfg.out_dir, "figures")
+    os.makedirs(fig_dir, exist_ok=True)
+    main_runs = {_label(n): trained[n]["run_dir"] for n in MAIN if n in trained}
+    if main_runs:
+        figures.training_curves(main_runs, os.path.join(fig_dir, "training_curves.png"))
+    abl_runs = {n: trained[n]["run_dir"] for n in trained if n in ABLATIONS or n == "otd3"}
+    if len(abl_runs) > 1:
+        figures.training_curves(abl_runs, os.path.join(fig_dir, "training_curves_ablations.png"))
+    figures.comparison_bars({s: {_label(n): results[s][n] for n in trained if n in MAIN} for s in EVAL},
+                            os.path.join(fig_dir, "comparison.png"), paper=PAPER)
+    if cfg.gifs and main_runs:
+        for p in figures.policy_gifs(main_runs, list(EVAL), fig_dir, seed=cfg.eval_seed):
+            print(f"wrote {p}")
+
+    total = time.perf_counter() - t0
+    md = report(cfg, trained, results, mline, total)
+    with open(os.path.join(cfg.out_dir, "report.md"), "w") as f:
+        f.write(md)
+    print(md)
+    print(f"report written to {os.path.join(cfg.out_dir, 'report.md')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
