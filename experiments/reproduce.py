@@ -29,13 +29,18 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-# Settings every configuration shares (on top of its preset): the paper's curriculum, our training
-# scenario mixture and observation. Why each: README "Reproducing the paper".
+# Settings every configuration shares (on top of its preset): the paper's curriculum
+# (train-static, then train-crowded) and the paper's observation (eq. 19). One reward coefficient
+# differs from D4: the near-obstacle penalty starts at 0.4 m clearance instead of 0.22 m, so that
+# every policy learns to keep pedestrians (which walk into a robot) further off; the
+# `otd3-paper-reward` ablation measures it. Probes that did not help at this budget (single seeds):
+# `env.lidar_history=1` and the `train-crowded+train-rooms` mixture (README, "What we tried").
 COMMON = [
     "curriculum.enabled=true",
-    "scenario=train-crowded+train-rooms",
-    "env.lidar_history=1",
+    "scenario=train-crowded",
+    "env.reward.near_threshold=0.4",
     "eval_scenario=eval-3",
+    "eval_every=8",
     "checkpoint_every=8",
     "checkpoint_buffer=false",
 ]
@@ -50,8 +55,7 @@ ABLATIONS = {
     "otd3-td3-hparams": ["algo=otd3", "learner.batch_size=256", "learner.actor_lr=3e-4", "learner.critic_lr=3e-4",
                          "learner.tau=0.005"],
     "otd3-her-future": ["algo=otd3", "her.strategy=future", "her.k=4"],
-    "otd3-no-history": ["algo=otd3", "env.lidar_history=0"],
-    "otd3-no-rooms": ["algo=otd3", "scenario=train-crowded"],
+    "otd3-paper-reward": ["algo=otd3", "env.reward.near_threshold=0.22"],
 }
 CONFIGS = {**MAIN, **ABLATIONS}
 LABELS = {"otd3": "O-TD3", "td3": "TD3", "dqn": "DQN"}
@@ -64,7 +68,7 @@ PAPER = {
 }
 # Per-seed budgets. Full: sized so that one seed stays under 15 min of wall time on the 2-core CPU
 # when 3 seeds share the program (README); quick: a first look.
-FULL = dict(total_steps=3_000_000, num_envs=256, targets=100, copies=16, seeds=3)
+FULL = dict(total_steps=1_600_000, num_envs=256, targets=100, copies=16, seeds=3)
 QUICK = dict(total_steps=200_000, num_envs=128, targets=20, copies=8, seeds=1)
 
 
