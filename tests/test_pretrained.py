@@ -1,0 +1,33 @@
+"""The committed policies under pretrained/ load with `load_policy` and act in their own env."""
+
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from otd3_jax import env as E
+from otd3_jax.learner.config import env_kwargs
+from otd3_jax.learner.run import load_policy
+
+ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrained")
+
+
+@pytest.mark.parametrize("algo", ["otd3", "td3", "dqn"])
+def test_pretrained_policy_loads_and_acts(algo):
+    params, cfg, policy = load_policy(os.path.join(ROOT, algo))
+    assert cfg.algo == algo and cfg.num_seeds == 3
+    leaves = jax.tree.leaves(params)
+    assert leaves and all(x.shape[0] == 3 for x in leaves)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
+    env = E.make("eval-2", **env_kwargs(cfg))
+    st = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 8))
+    acts = [np.asarray(policy(jax.tree.map(lambda x: x[s], params), st.obs)) for s in range(3)]
+    for a in acts:
+        assert a.shape == (8, env.action_size) and np.all(np.abs(a) <= 1.0 + 1e-6)
+    assert not np.allclose(acts[0], acts[1])  # Seeds are different policies.
+
+
+def test_load_policy_rejects_a_folder_without_one(tmp_path):
+    with pytest.raises(ValueError, match="holds no policy"):
+        load_policy(str(tmp_path))
