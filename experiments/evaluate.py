@@ -35,16 +35,9 @@ class EvalConfig:
 
 def parse(argv: list[str]) -> EvalConfig:
     """EvalConfig from `key=value` overrides; ValueError names a bad key or value."""
-    from omegaconf import OmegaConf
-    from omegaconf.errors import OmegaConfBaseException
+    from otd3_jax.learner.config import merge_overrides
 
-    for a in argv:
-        if "=" not in a or a.startswith("="):
-            raise ValueError(f"argument {a!r} is not of the form key=value")
-    try:
-        cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(EvalConfig), OmegaConf.from_dotlist(argv)))
-    except OmegaConfBaseException as e:
-        raise ValueError(f"bad argument: {str(e).splitlines()[0]}") from None
+    cfg = merge_overrides(EvalConfig, argv, what="argument")
     if not cfg.run_dir:
         raise ValueError("run_dir= is required (a run directory or a policy folder such as pretrained/otd3)")
     if not os.path.exists(cfg.run_dir):

@@ -90,16 +90,9 @@ class ReproConfig:
 
 def parse(argv: list[str]) -> ReproConfig:
     """ReproConfig from key=value overrides, defaults resolved from the mode; ValueError if bad."""
-    from omegaconf import OmegaConf
-    from omegaconf.errors import OmegaConfBaseException
+    from otd3_jax.learner.config import merge_overrides
 
-    for a in argv:
-        if "=" not in a or a.startswith("="):
-            raise ValueError(f"argument {a!r} is not of the form key=value")
-    try:
-        cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ReproConfig), OmegaConf.from_dotlist(argv)))
-    except OmegaConfBaseException as e:
-        raise ValueError(f"bad argument: {str(e).splitlines()[0]}") from None
+    cfg = merge_overrides(ReproConfig, argv, what="argument")
     mode = QUICK if cfg.quick else FULL
     for k in ("seeds", "total_steps", "num_envs", "targets", "copies"):
         v = getattr(cfg, k)

@@ -219,7 +219,9 @@ class NavEnv(Env):
         else:
             ranges = jnp.full((p.num_beams,), p.max_range, jnp.float32)
         z3 = jnp.zeros(3, jnp.float32)
-        hist = jnp.broadcast_to(observation.pooled(ranges, p), (p.lidar_history, p.lidar_obs_size))
+        hist = jnp.zeros((0, p.lidar_obs_size), jnp.float32)
+        if p.lidar_history:
+            hist = jnp.broadcast_to(observation.pooled(ranges, p), (p.lidar_history, p.lidar_obs_size))
         return EnvState(lidar_hist=hist, pose=pose, twist=z3, wheel_speeds=z3, goal=goal, d0=jnp.linalg.norm(goal - pose[:2]),
                         start=pose[:2], t=jnp.zeros((), jnp.int32), collided=jnp.zeros((), bool), lidar=ranges,
                         scene=scene, peds=peds, scenario=scenario, coefs=coefs, key=key_state)

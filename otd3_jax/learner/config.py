@@ -121,7 +121,7 @@ class TrainConfig:
 
 def scenario_names(scenario: str) -> list[str]:
     """The scenarios of a `scenario` value: one name or path, or a mixture "a+b+..."."""
-    return [s for s in scenario.split("+")]
+    return scenario.split("+")
 
 
 def eval_scenario_of(cfg: "TrainConfig") -> str:
@@ -197,31 +197,42 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     return cfg
 
 
+def _check_form(pairs: list[str], what: str) -> None:
+    for o in pairs:
+        if "=" not in o or o.startswith("="):
+            raise ValueError(f"{what} {o!r} is not of the form key=value")
+
+
+def merge_overrides(base: Any, pairs: list[str], what: str = "override") -> Any:
+    """`base` (a dataclass instance or class) with Hydra-style `key=value` pairs merged in by OmegaConf.
+
+    Serves every command line of the project (training, evaluation, reproduction).
+    Raises:
+      ValueError: a pair not of the form key=value, an unknown key or a value of the wrong type;
+        the message calls each pair a `what`.
+    """
+    _check_form(pairs, what)
+    try:
+        return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(base), OmegaConf.from_dotlist(list(pairs))))
+    except OmegaConfBaseException as e:
+        msg = str(e).splitlines()[0]
+        key = getattr(e, "full_key", None)
+        raise ValueError(f"bad {what}{f' for {key!r}' if key else ''}: {msg}") from None
+
+
 def parse_overrides(overrides: list[str]) -> TrainConfig:
     """Build a TrainConfig from Hydra-style `key=value` overrides (`algo=` picks the preset).
 
     Raises:
       ValueError: malformed override, unknown key, wrong type or out-of-range value.
     """
-    pairs = []
-    for o in overrides:
-        if "=" not in o or o.startswith("="):
-            raise ValueError(f"override {o!r} is not of the form key=value")
-        pairs.append(o)
+    _check_form(overrides, "override")
     algo = "otd3"
-    for o in pairs:
+    for o in overrides:
         k, v = o.split("=", 1)
         if k == "algo":
             algo = v
-    base = OmegaConf.structured(preset(algo))
-    try:
-        merged = OmegaConf.merge(base, OmegaConf.from_dotlist(pairs))
-        cfg = OmegaConf.to_object(merged)
-    except OmegaConfBaseException as e:
-        msg = str(e).splitlines()[0]
-        key = getattr(e, "full_key", None)
-        raise ValueError(f"bad override{f' for {key!r}' if key else ''}: {msg}") from None
-    return validate(cfg)
+    return validate(merge_overrides(preset(algo), overrides))
 
 
 def to_yaml(cfg: TrainConfig) -> str:
