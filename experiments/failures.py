@@ -1,0 +1,99 @@
+"""Where a policy fails: pedestrian collisions by who closed in, and eval-1 outcomes by room.
+
+    python -m experiments.failures run_dir=pretrained/otd3 scenario=eval-3
+    python -m experiments.failures run_dir=pretrained/otd3 scenario=eval-1 copies=64 steps=1500
+
+Rolls the deterministic policy (seed 0 of a multi-seed run) in `copies` copies for `steps` actions.
+For every pedestrian collision it compares the robot's executed velocity towards the nearest
+pedestrian with that pedestrian's velocity towards the robot (closing speeds > 0.05 m/s count), and
+prints how many were robot-driven, pedestrian-driven or both. For eval-1 it also counts goals,
+collisions and time-outs by (start room, goal room), rooms split at its walls x = 2.7 and x = 5.3.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+
+ROOM_WALLS = (2.7, 5.3)  # eval-1's interior walls (otd3_jax.env.scenarios.PRESETS["eval-1"]).
+
+
+@dataclass
+class FailConfig:
+    run_dir: str = "pretrained/otd3"
+    scenario: str = "eval-3"
+    copies: int = 64
+    steps: int = 1000
+    seed: int = 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        print(__doc__)
+        return 0
+    from otd3_jax.learner.config import merge_overrides
+
+    try:
+        cfg = merge_overrides(FailConfig, argv, what="argument")
+        if cfg.copies < 1 or cfg.steps < 1:
+            raise ValueError(f"copies={cfg.copies} and steps={cfg.steps} must both be >= 1")
+        from otd3_jax.learner.run import load_policy
+
+        params, tcfg, policy = load_policy(cfg.run_dir)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    import jax
+
+    from otd3_jax import env as E
+    from otd3_jax.learner.config import env_kwargs
+
+    if tcfg.num_seeds > 1:
+        params = jax.tree.map(lambda x: x[0], params)
+    env = E.make(cfg.scenario, **env_kwargs(tcfg))
+    vmax = env.params.v_max
+
+    @jax.jit
+    def step(st):
+        nst = jax.vmap(env.step)(st, policy(params, st.obs))
+        es = st.pipeline_state
+        return nst, dict(pos=es.pose[:, :2], peds=es.peds.pos, pv=es.peds.vel, mask=es.peds.mask,
+                         rv=nst.info["last_obs"][:, env.layout.velocity] * vmax, start=st.info["start"],
+                         goal=es.goal, ped=nst.metrics["ped_collisions"], static=nst.metrics["static_collisions"],
+                         timeout=nst.metrics["timeouts"], goals=nst.metrics["goals"])
+
+    st = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.copies))
+    who = dict(robot=0, pedestrian=0, both=0)
+    rooms: dict[tuple[int, int], dict[str, int]] = {}
+    for _ in range(cfg.steps):
+        st, m = step(st)
+        m = jax.device_get(m)
+        for i in np.nonzero(m["ped"] > 0)[0]:
+            d = m["peds"][i] - m["pos"][i]
+            dist = np.where(m["mask"][i], np.linalg.norm(d, axis=-1), np.inf)
+            j = int(np.argmin(dist))
+            u = d[j] / dist[j]
+            robot, ped = float(m["rv"][i] @ u), float(-(m["pv"][i][j] @ u))
+            who["both" if robot > 0.05 and ped > 0.05 else "robot" if robot > ped else "pedestrian"] += 1
+        for key in ("goals", "ped", "static", "timeout"):
+            for i in np.nonzero(m[key] > 0)[0]:
+                r = (int(np.digitize(m["start"][i][0], ROOM_WALLS)), int(np.digitize(m["goal"][i][0], ROOM_WALLS)))
+                rooms.setdefault(r, dict(goals=0, ped=0, static=0, timeout=0))[key] += 1
+    n = sum(who.values())
+    print(f"{cfg.scenario}: {cfg.copies} copies x {cfg.steps} actions; pedestrian collisions {n}: "
+          + ", ".join(f"{k}-driven {v} ({100 * v / max(n, 1):.0f}%)" for k, v in who.items()))
+    if cfg.scenario == "eval-1":
+        print("start room -> goal room: goals / collisions / time-outs, success %")
+        for r in sorted(rooms):
+            c = rooms[r]
+            ended = sum(c.values())
+            print(f"  {r[0]} -> {r[1]}: {c['goals']} / {c['ped'] + c['static']} / {c['timeout']}, "
+                  f"{100 * c['goals'] / max(ended, 1):.0f}%")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
