@@ -59,7 +59,7 @@ def main() -> None:
     def rollout(state, key):
         def body(s, k):
             a = jax.random.uniform(k, (n, env.action_size), minval=-1.0, maxval=1.0)
-            s = jax.vmap(env.step)(s, a)
+            s = env.step_batch(s, a)
             return s, s.metrics["episodes"].sum()
         state, eps = jax.lax.scan(body, state, jax.random.split(key, args.steps))
         return state, eps.sum()

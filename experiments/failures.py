@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
 
     @jax.jit
     def step(st):
-        nst = jax.vmap(env.step)(st, policy(params, st.obs))
+        nst = env.step_batch(st, policy(params, st.obs))
         es = st.pipeline_state
         return nst, dict(pos=es.pose[:, :2], peds=es.peds.pos, pv=es.peds.vel, mask=es.peds.mask,
                          rv=nst.info["last_obs"][:, env.layout.velocity] * vmax, start=st.info["start"],

@@ -112,7 +112,7 @@ def make_protocol(env, policy: Callable, targets: int = 100, copies: int = 16,
 
         def body(c):
             st, acc, rec, idx, n = c
-            nst = jax.vmap(env.step)(st, policy(params, st.obs))
+            nst = env.step_batch(st, policy(params, st.obs))
             step_len, dv, dw, wheel = _motion(st.obs, nst.info["last_obs"], p)
             acc = acc + jnp.stack([jnp.ones_like(dv), step_len, dv, dw, wheel], -1)
             ended = (nst.done > 0) & (idx < targets)

@@ -466,6 +466,21 @@ def test_copies_are_independent_under_vmap(env, step_fn, start):
     assert trees_bitwise_equal(permute(s1), s2)
 
 
+def test_step_batch_equals_vmapped_step(env, step_fn, start):
+    """The compacted auto-reset gives what vmap(step) gives, step by step, with several passes per step."""
+    step_batch = jax.jit(lambda s, a: env.step_batch(s, a, chunk=3))
+    t0 = jnp.asarray(np.random.default_rng(3).integers(0, env.params.episode_steps, N), jnp.int32)
+    s, ends, most = hand_state(start, t=t0), 0, 0
+    for a in random_actions(np.random.default_rng(3), N, 40):
+        ref, got = step_fn(s, jnp.asarray(a)), step_batch(s, jnp.asarray(a))
+        for x, y in zip(jax.tree.leaves(ref), jax.tree.leaves(got)):
+            np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-6, atol=1e-6)
+        ends += int(ref.done.sum())
+        most = max(most, int(ref.done.sum()))
+        s = ref
+    assert ends > 30 and most > 3  # Resets happened, some steps needed more than one pass of 3 rows.
+
+
 # ------------------------------------------------------------------ safety filter and social force (env B)
 @pytest.fixture(scope="module")
 def rollout_b(env_b, step_b, start):

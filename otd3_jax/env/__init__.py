@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from otd3_jax.env import kinematics, lidar, observation, pedestrians, reward, scenarios, scene
-from otd3_jax.env.env import METRIC_KEYS, NavEnv, sample_goal, sample_pose
+from otd3_jax.env.env import METRIC_KEYS, NavEnv, sample_goal, sample_pose, step_batch
 from otd3_jax.env.lidar import scan
 from otd3_jax.env.scenarios import PRESETS, ScenarioSpec, get_spec
 from otd3_jax.env.scene import make_scene
@@ -67,6 +67,6 @@ def make(
 
 __all__ = [
     "make", "NavEnv", "EnvParams", "EnvState", "Pedestrians", "RewardCoefs", "ScenarioData", "Scene",
-    "ScenarioSpec", "PRESETS", "METRIC_KEYS", "make_scene", "scan", "sample_goal", "sample_pose",
+    "ScenarioSpec", "PRESETS", "METRIC_KEYS", "make_scene", "scan", "sample_goal", "sample_pose", "step_batch",
     "kinematics", "lidar", "observation", "pedestrians", "reward", "scenarios", "scene",
 ]

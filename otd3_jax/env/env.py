@@ -1,7 +1,7 @@
 """The navigation environment as a brax `Env`: reset, step, auto-reset (SPEC D1–D10).
 
 One env object holds no state, only static parameters and default data; everything that changes
-lives in `brax.envs.base.State`. Vectorise with `jax.vmap(env.step)`.
+lives in `brax.envs.base.State`. Vectorise with `env.step_batch` (= `jax.vmap(env.step)`, faster).
 
 - `state.pipeline_state`: `EnvState` (pose, twist, goal, scene, pedestrians, scenario, key, ...).
 - `state.obs`: (observation_size,) float32, layout in `otd3_jax.env.observation`.
@@ -70,6 +70,32 @@ def sample_pose(key: jax.Array, scene: Scene, peds, params: EnvParams) -> jax.Ar
     return jnp.stack(pick_best(score, x, y, (2.0 * u[2] - 1.0) * jnp.pi))
 
 
+def step_batch(env: Env):
+    """The batched step of any brax env: `env.step_batch` where it has one, else `jax.vmap(env.step)`."""
+    return getattr(env, "step_batch", None) or jax.vmap(env.step)
+
+
+def replace_rows(mask: jax.Array, fn, base, chunk: int):
+    """`base` with its rows i where mask[i] replaced by fn's rows, computing fn only for those rows.
+
+    Args:
+      mask: (n,) bool, the rows to replace.
+      fn: (chunk,) int32 row indices -> a pytree like `base` with leading axis chunk (the new rows).
+      base: pytree of arrays with leading axis n.
+      chunk: rows per pass (static); passes run while rows are pending, none when mask is all False.
+    """
+    n = mask.shape[0]
+
+    def one_pass(carry):
+        pending, tree = carry
+        idx = jnp.nonzero(pending, size=chunk, fill_value=n)[0]  # n: a padding slot, dropped below.
+        rows = fn(jnp.minimum(idx, n - 1))
+        tree = jax.tree.map(lambda t, r: t.at[idx].set(r, mode="drop"), tree, rows)
+        return pending.at[idx].set(False, mode="drop"), tree
+
+    return jax.lax.while_loop(lambda c: jnp.any(c[0]), one_pass, (mask, base))[1]
+
+
 class NavEnv(Env):
     """Omnidirectional robot with a 360° lidar among pedestrians (SPEC §1–§3).
 
@@ -114,8 +140,40 @@ class NavEnv(Env):
 
     def step(self, state: State, action: jax.Array) -> State:
         """One control period `dt` (D2): safety filter, substeps with collision checks, reward, auto-reset."""
+        adv = self._advance(state.pipeline_state, action)
+        after = self._after_episode(adv)
+        nxt = jax.tree.map(lambda a, b: jnp.where(adv["done"], a, b), after, adv["stepped"])
+        out = self._sense(state.pipeline_state, adv, nxt)
+        return out.replace(obs=jnp.where(adv["done"], self._observe(out.pipeline_state), out.obs))
+
+    def step_batch(self, state: State, action: jax.Array, chunk: int | None = None) -> State:
+        """`jax.vmap(self.step)` for a batch of copies (leading axis), with the auto-reset compacted.
+
+        The result equals `jax.vmap(self.step)(state, action)` (same keys, same draws). Only the few
+        copies whose episode ended this step pay for a respawn / new goal: they are gathered in chunks
+        of `chunk` rows, reset, and scattered back; a step where no
+        episode ended does none of that work. Under `vmap` every copy computed the reset and a
+        select kept it or not (measured ~8 of ~17 ms per step at 4096 copies, 360 beams).
+
+        Args:
+          state: batched State, leading axis n.
+          action: (n, action_size).
+          chunk: rows reset per pass (static; default max(n // 16, min(n, 8))).
+        """
+        adv = jax.vmap(self._advance)(state.pipeline_state, action)
+        n = adv["done"].shape[0]
+        chunk = max(n // 16, min(n, 8)) if chunk is None else chunk
+        after = lambda idx: jax.vmap(self._after_episode)(jax.tree.map(lambda x: x[idx], adv))  # noqa: E731
+        nxt = replace_rows(adv["done"], after, adv["stepped"], chunk)
+        out = jax.vmap(self._sense)(state.pipeline_state, adv, nxt)
+        # obs equals last_obs except where an episode ended: observe only those rows again.
+        fresh = lambda idx: jax.vmap(self._observe)(jax.tree.map(lambda x: x[idx], out.pipeline_state))  # noqa: E731
+        return out.replace(obs=replace_rows(adv["done"], fresh, out.obs, chunk))
+
+    # ------------------------------------------------------------------ the three parts of a step
+    def _advance(self, es: EnvState, action: jax.Array) -> dict:
+        """Filter, substeps, episode end: the stepped EnvState and the step's flags and draws."""
         p = self.params
-        es: EnvState = state.pipeline_state
         # One threefry call per step; the many draws below are hashed from its seed (see fastrand).
         key, sub = jax.random.split(es.key)
         k_ped, k_wp, k_noise, k_goal, k_respawn = fastrand.split(sub, 5)
@@ -156,22 +214,32 @@ class NavEnv(Env):
         arrived = (jnp.linalg.norm(es.goal - pose[:2]) < p.goal_radius) & ~collided
         t = es.t + 1
         timeout = (t >= p.episode_steps) & ~collided & ~arrived
-        done = collided | arrived | timeout
         stepped = es.replace(pose=pose, twist=twist, wheel_speeds=wheels, t=t, collided=collided, peds=peds, key=key)
+        return dict(stepped=stepped, hit_static=hit_static, hit_ped=hit_ped, collided=collided, arrived=arrived,
+                    timeout=timeout, done=collided | arrived | timeout, overridden=overridden, k_noise=k_noise,
+                    k_goal=k_goal, k_respawn=k_respawn)
 
-        # AUTO-RESET (D3): new goal from here after arrival / time-out; respawn after a collision.
-        new_goal = sample_goal(k_goal, es.scene, pose[:2], p)
+    def _after_episode(self, adv: dict) -> EnvState:
+        """AUTO-RESET (D3): new goal from here after arrival / time-out; respawn after a collision."""
+        p, stepped = self.params, adv["stepped"]
+        pose = stepped.pose
+        new_goal = sample_goal(adv["k_goal"], stepped.scene, pose[:2], p)
         next_goal = stepped.replace(goal=new_goal, d0=jnp.linalg.norm(new_goal - pose[:2]), start=pose[:2],
-                                    t=jnp.zeros_like(t), collided=jnp.zeros((), bool))
-        respawn = self._respawn(k_respawn, es.scenario, es.coefs, scan=False, key=key)
-        after = jax.tree.map(lambda a, b: jnp.where(collided, a, b), respawn, next_goal)
-        nxt = jax.tree.map(lambda a, b: jnp.where(done, a, b), after, stepped)
+                                    t=jnp.zeros_like(stepped.t), collided=jnp.zeros((), bool))
+        respawn = self._respawn(adv["k_respawn"], stepped.scenario, stepped.coefs, scan=False, key=stepped.key)
+        return jax.tree.map(lambda a, b: jnp.where(adv["collided"], a, b), respawn, next_goal)
 
-        # SENSE AND REWARD (eq. 19, D4). One scan serves both the transition and the next state:
-        # unless the robot collided, both have the same pose, scene and pedestrians.
+    def _sense(self, es: EnvState, adv: dict, nxt: EnvState) -> State:
+        """SENSE AND REWARD (eq. 19, D4) for the transition es -> stepped and the next state nxt.
+
+        Returns the step's State with `obs` = last_obs; the caller observes `nxt` where done.
+        """
+        p, stepped, collided, done = self.params, adv["stepped"], adv["collided"], adv["done"]
+        # One scan serves both the transition and the next state: unless the robot collided, both
+        # have the same pose, scene and pedestrians.
         ranges = lidar.scan(nxt.scene, nxt.pose[:2], nxt.pose[2], p.num_beams, p.max_range, nxt.peds,
-                            p.ped_radius, p.lidar_noise_std, k_noise)
-        r, _ = compute_reward(pose, twist, jnp.min(ranges), es.goal, es.d0, collided, es.coefs,
+                            p.ped_radius, p.lidar_noise_std, adv["k_noise"])
+        r, _ = compute_reward(stepped.pose, stepped.twist, jnp.min(ranges), es.goal, es.d0, collided, es.coefs,
                               p.robot_radius, p.v_max, p.goal_radius)
         hist = es.lidar_hist
         if p.lidar_history:  # Shift in the scan this step started from; a respawn starts a fresh history.
@@ -180,13 +248,14 @@ class NavEnv(Env):
             nxt = nxt.replace(lidar_hist=jnp.where(collided, fresh, hist))
         nxt = nxt.replace(lidar=ranges)
         last_obs = self._observe(stepped.replace(lidar=jnp.where(collided, es.lidar, ranges), lidar_hist=hist))
-        obs = jnp.where(done, self._observe(nxt), last_obs)
 
         fl = lambda x: x.astype(jnp.float32)  # noqa: E731
-        metrics = dict(goals=fl(arrived), static_collisions=fl(hit_static), ped_collisions=fl(hit_ped),
-                       timeouts=fl(timeout), overrides=fl(overridden), episodes=fl(done))
-        info = dict(truncation=fl(timeout), last_obs=last_obs, overridden=fl(overridden), d0=nxt.d0, start=nxt.start)
-        return State(pipeline_state=nxt, obs=obs, reward=r.astype(jnp.float32), done=fl(done),
+        metrics = dict(goals=fl(adv["arrived"]), static_collisions=fl(adv["hit_static"]),
+                       ped_collisions=fl(adv["hit_ped"]), timeouts=fl(adv["timeout"]),
+                       overrides=fl(adv["overridden"]), episodes=fl(done))
+        info = dict(truncation=fl(adv["timeout"]), last_obs=last_obs, overridden=fl(adv["overridden"]), d0=nxt.d0,
+                    start=nxt.start)
+        return State(pipeline_state=nxt, obs=last_obs, reward=r.astype(jnp.float32), done=fl(done),
                      metrics=metrics, info=info)
 
     # ------------------------------------------------------------------ helpers

@@ -28,21 +28,38 @@ SF_A_OBS, SF_B_OBS = 3.0, 0.2
 SF_A_ROBOT, SF_B_ROBOT = 3.0, 0.3
 
 
+UNROLL_CANDIDATES = 16  # Up to this many candidates, sample_free_points unrolls them (see there).
+
+
 def sample_free_points(key, scene: Scene, n: int, clearance: float, tries: int) -> tuple[jax.Array, jax.Array]:
     """Up to n points (n, 2) uniformly in the arena with `clearance` to static geometry.
 
     Rejection sampling with a fixed number of tries per point (static shapes); returns (points,
     ok (n,) bool) where ok is False for a point that found no free spot (it then gets the first try).
+    With few candidates (the per-step waypoint renewal) each is its own scalar per copy, unrolled:
+    under vmap every operation then runs over the copies, a long vector (measured 2x faster than
+    the array form); with many (placement at a respawn) unrolling would multiply compile time, so
+    they form one flat (n * tries,) vector per copy ((n, tries) = (6, 8) ran ~4x slower per point).
     """
     lo, hi = scene.bounds[:2] + clearance, scene.bounds[2:] - clearance
-    # Candidates as one flat (n * tries,) vector: the clearance loop then vectorises over a long
-    # minor axis ((n, tries) = (6, 8) ran ~4x slower per point).
     u = fastrand.uniform(key, (2, n * tries))
     x = lo[0] + u[0] * (hi[0] - lo[0])
     y = lo[1] + u[1] * (hi[1] - lo[1])
-    free = (static_clearance_xy(scene, x, y) >= clearance).astype(jnp.float32).reshape(n, tries)
-    px, py = pick_best(free, x.reshape(n, tries), y.reshape(n, tries))
-    return jnp.stack([px, py], -1), jnp.max(free, axis=-1) > 0.0
+    if n * tries > UNROLL_CANDIDATES:
+        free = (static_clearance_xy(scene, x, y) >= clearance).astype(jnp.float32).reshape(n, tries)
+        px, py = pick_best(free, x.reshape(n, tries), y.reshape(n, tries))
+        return jnp.stack([px, py], -1), jnp.max(free, axis=-1) > 0.0
+    free = materialize(lambda: [_static_clearance_xy(scene, x[i], y[i]) >= clearance for i in range(n * tries)], x)
+    pts, oks = [], []
+    for j in range(n):  # Tries from last to first: the first free one is written last and wins.
+        i = j * tries + tries - 1
+        px, py, ok = x[j * tries], y[j * tries], free[i]
+        px, py = jnp.where(free[i], x[i], px), jnp.where(free[i], y[i], py)
+        for i in range(j * tries + tries - 2, j * tries - 1, -1):
+            px, py, ok = jnp.where(free[i], x[i], px), jnp.where(free[i], y[i], py), ok | free[i]
+        pts.append(jnp.stack([px, py]))
+        oks.append(ok)
+    return (jnp.stack(pts), jnp.stack(oks)) if pts else (jnp.zeros((0, 2), jnp.float32), jnp.zeros((0,), bool))
 
 
 def init(key: jax.Array, scene: Scene, scenario: ScenarioData, max_peds: int, ped_radius: float,
@@ -136,13 +153,18 @@ def move(peds: Pedestrians, v_pref: jax.Array, scene: Scene, robot_pos: jax.Arra
 
 
 def renew_waypoints(peds: Pedestrians, key: jax.Array, scene: Scene, scenario: ScenarioData, blocked: jax.Array,
-                    ped_radius: float, tries: int = 8) -> Pedestrians:
-    """New waypoint and timer for pedestrians that arrived, ran out of time or were blocked."""
+                    ped_radius: float, tries: int = 2) -> Pedestrians:
+    """New waypoint and timer for pedestrians that arrived, ran out of time or were blocked.
+
+    Few tries per step, because this runs for every pedestrian of every copy at every step while
+    renewals are rare: a pedestrian whose tries all land in geometry keeps its waypoint, and its
+    reason to renew (arrived, timer out, blocked) still holds at the next step, which tries again.
+    """
     gap = peds.waypoint - peds.pos
     arrived = gap[:, 0] ** 2 + gap[:, 1] ** 2 < WAYPOINT_REACHED**2
-    renew = arrived | (peds.timer <= 0.0) | blocked
     k_pts, k_t = fastrand.split(key, 2)
-    new_wp, _ = sample_free_points(k_pts, scene, peds.pos.shape[0], ped_radius + 0.05, tries)
+    new_wp, found = sample_free_points(k_pts, scene, peds.pos.shape[0], ped_radius + 0.05, tries)
+    renew = (arrived | (peds.timer <= 0.0) | blocked) & found
     new_timer = fastrand.uniform(k_t, peds.timer.shape, minval=scenario.ped_waypoint_time[0],
                                    maxval=scenario.ped_waypoint_time[1])
     return peds.replace(

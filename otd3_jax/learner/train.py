@@ -280,7 +280,7 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         # COLLECT
         key, k_act, k_learn = jax.random.split(ts.key, 3)
         action, stored = act(ts, k_act)
-        nxt = jax.vmap(env.step)(ts.env_state, action)
+        nxt = E.step_batch(env)(ts.env_state, action)
         next_obs = nxt.info.get("last_obs", nxt.obs)
         trunc = nxt.info.get("truncation", jnp.zeros_like(nxt.done))
         done = nxt.done > 0.5
@@ -332,7 +332,7 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         st = jax.vmap(eval_env.reset)(jax.random.split(key, cfg.eval_envs))
 
         def body(st, _):
-            st = jax.vmap(eval_env.step)(st, policy(params, st.obs))
+            st = E.step_batch(eval_env)(st, policy(params, st.obs))
             keys = ("goals", "static_collisions", "ped_collisions", "timeouts")
             m = {k: jnp.sum(st.metrics.get(k, jnp.zeros_like(st.reward))) for k in keys}
             return st, {**m, "episodes": jnp.sum(st.done), "reward": jnp.mean(st.reward)}
