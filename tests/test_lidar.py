@@ -250,3 +250,23 @@ def test_scan_under_jit_vmap():
         np.testing.assert_allclose(clean[i], ref, atol=1e-4)
     assert np.all((noisy >= 0) & (noisy <= 3.5))
     assert not np.allclose(noisy, clean)
+
+
+@pytest.mark.parametrize("masked_wall", [None, 1, 2])
+def test_arena_walls_fast_path_equals_segment_tests(masked_wall):
+    """Scene.arena_walls (segments 0-3 = the bounds' edges) gives the scan of the four ray-segment tests."""
+    walls = arena_walls(8.0, 6.0) + [(2.0, 1.0, 2.0, 5.0), (5.0, 3.0, 7.5, 3.0)]
+    sc = make_scene(circles=[(6.0, 1.5, 0.4)], segments=walls, bounds=(0.0, 0.0, 8.0, 6.0), max_circles=MAX_CIRC,
+                    max_segments=MAX_SEG)
+    if masked_wall is not None:
+        sc = sc.replace(segment_mask=sc.segment_mask.at[masked_wall].set(False))
+    fast = sc.replace(arena_walls=True)
+    rng = np.random.default_rng(0)
+    headings = np.concatenate([[0.0, np.pi / 2, np.pi, -np.pi / 2], rng.uniform(-np.pi, np.pi, 12)])
+    for h in headings:
+        pos = rng.uniform([0.3, 0.3], [7.7, 5.7])
+        for n in (4, 360):
+            a, b = run(sc, pos, h, n=n, max_range=20.0), run(fast, pos, h, n=n, max_range=20.0)
+            np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
+    # The fast path is not a no-op: with a wall masked, some beam escapes to max_range.
+    assert masked_wall is None or np.any(run(fast, (4.0, 3.0), 0.0, n=360, max_range=20.0) == 20.0)

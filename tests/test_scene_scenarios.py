@@ -33,6 +33,19 @@ def test_static_clearance_analytic_and_masked():
     assert sc.circles.shape == (3, 3) and int(sc.circle_mask.sum()) == 1
 
 
+def test_static_clearance_arena_walls_fast_path():
+    """Scene.arena_walls: the four gaps to the bounds equal the point-segment distances inside the arena."""
+    walls = arena_walls(8.0, 6.0) + [(2.0, 1.0, 2.0, 5.0)]
+    sc = make_scene(circles=[(6.0, 1.5, 0.4)], segments=walls, boxes=[(4.0, 4.0, 1.0, 0.5)],
+                    bounds=(0.0, 0.0, 8.0, 6.0))
+    pts = jnp.asarray(np.random.default_rng(0).uniform([0.0, 0.0], [8.0, 6.0], (500, 2)), jnp.float32)
+    for masked in (None, 2):
+        s = sc if masked is None else sc.replace(segment_mask=sc.segment_mask.at[masked].set(False))
+        np.testing.assert_allclose(np.asarray(static_clearance(s.replace(arena_walls=True), pts)),
+                                   np.asarray(static_clearance(s, pts)), atol=1e-5)
+    assert float(static_clearance(sc.replace(arena_walls=True), jnp.array([8.5, 3.0]))) < 0.0  # Outside.
+
+
 def test_ped_clearance_and_bounds():
     peds = Pedestrians(pos=jnp.array([[1.0, 1.0], [3.0, 1.0], [0.0, 0.0]]), vel=jnp.zeros((3, 2)),
                        waypoint=jnp.zeros((3, 2)), pref_speed=jnp.zeros(3), timer=jnp.zeros(3),

@@ -33,8 +33,8 @@ from otd3_jax._quiet import Env, State
 from otd3_jax.env import kinematics, lidar, observation, pedestrians
 from otd3_jax.env.reward import reward as compute_reward
 from otd3_jax.env.scenarios import ScenarioSpec, sample_scene, to_data
-from otd3_jax.env.scene import (inside_bounds, ped_clearance, ped_clearance_xy, pick_best, static_clearance,
-                                static_clearance_xy)
+from otd3_jax.env.scene import (inside_bounds, materialize, ped_clearance, ped_clearance_xy, pick_best,
+                                static_clearance, static_clearance_xy)
 from otd3_jax.env.types import EnvParams, EnvState, RewardCoefs, ScenarioData, Scene
 
 METRIC_KEYS = ("goals", "static_collisions", "ped_collisions", "timeouts", "overrides", "episodes")
@@ -165,7 +165,11 @@ class NavEnv(Env):
         chunk = max(n // 16, min(n, 8)) if chunk is None else chunk
         after = lambda idx: jax.vmap(self._after_episode)(jax.tree.map(lambda x: x[idx], adv))  # noqa: E731
         nxt = replace_rows(adv["done"], after, adv["stepped"], chunk)
-        out = jax.vmap(self._sense)(state.pipeline_state, adv, nxt)
+        # One fence around the whole batch of scans: under vmap, a fence per copy becomes a while
+        # loop with a per-copy predicate, i.e. a (n, num_beams) select and a zero fill per step.
+        scan_all = lambda: jax.vmap(lambda s, k: self._scan(s, k, fence=False))(nxt, adv["k_noise"])  # noqa: E731
+        ranges = materialize(scan_all, nxt.pose[:1, 0])
+        out = jax.vmap(self._sense)(state.pipeline_state, adv, nxt, ranges)
         # obs equals last_obs except where an episode ended: observe only those rows again.
         fresh = lambda idx: jax.vmap(self._observe)(jax.tree.map(lambda x: x[idx], out.pipeline_state))  # noqa: E731
         return out.replace(obs=replace_rows(adv["done"], fresh, out.obs, chunk))
@@ -229,16 +233,22 @@ class NavEnv(Env):
         respawn = self._respawn(adv["k_respawn"], stepped.scenario, stepped.coefs, scan=False, key=stepped.key)
         return jax.tree.map(lambda a, b: jnp.where(adv["collided"], a, b), respawn, next_goal)
 
-    def _sense(self, es: EnvState, adv: dict, nxt: EnvState) -> State:
+    def _scan(self, es: EnvState, key: jax.Array, fence: bool = True) -> jax.Array:
+        """The lidar scan (num_beams,) from es's pose, scene and pedestrians."""
+        p = self.params
+        return lidar.scan(es.scene, es.pose[:2], es.pose[2], p.num_beams, p.max_range, es.peds, p.ped_radius,
+                          p.lidar_noise_std, key, fence)
+
+    def _sense(self, es: EnvState, adv: dict, nxt: EnvState, ranges: jax.Array | None = None) -> State:
         """SENSE AND REWARD (eq. 19, D4) for the transition es -> stepped and the next state nxt.
 
-        Returns the step's State with `obs` = last_obs; the caller observes `nxt` where done.
+        `ranges`: nxt's scan when the caller made it (default: scanned here). Returns the step's
+        State with `obs` = last_obs; the caller observes `nxt` where done.
         """
         p, stepped, collided, done = self.params, adv["stepped"], adv["collided"], adv["done"]
         # One scan serves both the transition and the next state: unless the robot collided, both
         # have the same pose, scene and pedestrians.
-        ranges = lidar.scan(nxt.scene, nxt.pose[:2], nxt.pose[2], p.num_beams, p.max_range, nxt.peds,
-                            p.ped_radius, p.lidar_noise_std, adv["k_noise"])
+        ranges = self._scan(nxt, adv["k_noise"]) if ranges is None else ranges
         r, _ = compute_reward(stepped.pose, stepped.twist, jnp.min(ranges), es.goal, es.d0, collided, es.coefs,
                               p.robot_radius, p.v_max, p.goal_radius)
         hist = es.lidar_hist

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from otd3_jax.env import fastrand
 import numpy as np
 
-from otd3_jax.env.scene import materialize
+from otd3_jax.env.scene import FAR, materialize
 from otd3_jax.env.types import Pedestrians, Scene
 
 
@@ -63,6 +63,23 @@ def _ray_segments(ranges, cos_a, sin_a, to_robot, segs, mask):
     return ranges
 
 
+def _ray_arena(ranges, dx, dy, px, py, bounds, mask):
+    """Fold in the arena walls (segments 0-3 = edges of `bounds`) for world beam directions dx, dy (B,).
+
+    From inside the box a ray leaves it through the nearer of the two walls it heads for, so two
+    divisions replace four ray-segment tests (measured 1.2 -> 0.35 ms at 4096 copies x 360 beams).
+    A masked wall is pushed to FAR; a ray parallel to a wall pair gets inf from it.
+    """
+    gx = jnp.where(dx > 0.0, jnp.where(mask[1], bounds[2] - px, FAR), jnp.where(mask[3], bounds[0] - px, -FAR))
+    gy = jnp.where(dy > 0.0, jnp.where(mask[2], bounds[3] - py, FAR), jnp.where(mask[0], bounds[1] - py, -FAR))
+    tx, ty = gx / dx, gy / dy
+    # Hit points must lie on the wall (only matters when a wall is masked and a ray leaves the box).
+    yx, xy = py + tx * dy, px + ty * dx
+    on_x = (tx >= 0.0) & (yx >= bounds[1]) & (yx <= bounds[3])
+    on_y = (ty >= 0.0) & (xy >= bounds[0]) & (xy <= bounds[2])
+    return jnp.minimum(ranges, jnp.minimum(jnp.where(on_x, tx, jnp.inf), jnp.where(on_y, ty, jnp.inf)))
+
+
 def scan(
     scene: Scene,
     position: jax.Array,
@@ -73,6 +90,7 @@ def scan(
     ped_radius: float = 0.25,
     noise_std: float = 0.0,
     key: jax.Array | None = None,
+    fence: bool = True,
 ) -> jax.Array:
     """Distances from `position` to the first hit along each beam.
 
@@ -85,6 +103,8 @@ def scan(
       peds: optional pedestrians, seen as discs of `ped_radius`.
       noise_std: std of additive Gaussian noise on hits (needs `key`); results stay in [0, max_range].
       key: PRNG key for the noise.
+      fence: compute the scan behind `scene.materialize` (see below); False when the caller
+        fences a whole batch of scans at once (`NavEnv.step_batch`).
     Returns:
       (num_beams,) float32 distances in [0, max_range].
     """
@@ -106,7 +126,11 @@ def scan(
 
     def beams():
         ranges = jnp.full((num_beams,), jnp.inf, jnp.float32)
-        ranges = _ray_segments(ranges, cos_a, sin_a, to_robot, seg, seg_mask)
+        if scene.arena_walls:
+            ranges = _ray_arena(ranges, c * cos_a - s * sin_a, s * cos_a + c * sin_a, px, py, scene.bounds, seg_mask)
+            ranges = _ray_segments(ranges, cos_a, sin_a, to_robot, seg[4:], seg_mask[4:])
+        else:
+            ranges = _ray_segments(ranges, cos_a, sin_a, to_robot, seg, seg_mask)
         ranges = _ray_circles(ranges, cos_a, sin_a, to_robot, circles[:, :2], circles[:, 2], circle_mask)
         if peds is not None and peds.pos.shape[0] > 0:
             radii = jnp.full((peds.pos.shape[0],), ped_radius, jnp.float32)
@@ -115,7 +139,7 @@ def scan(
 
     # Computed once behind a fusion boundary: the scan has several consumers (min, pooling, state),
     # see `scene.materialize` (measured 8x slower without it).
-    ranges = materialize(beams, heading)
+    ranges = materialize(beams, heading) if fence else beams()
     if noise_std > 0.0 and key is not None:
         noisy = ranges + noise_std * fastrand.normal(key, ranges.shape)
         ranges = jnp.where(ranges < max_range, jnp.clip(noisy, 0.0, max_range), ranges)

@@ -339,4 +339,4 @@ def sample_scene(key: jax.Array, data: ScenarioData, randomize_layouts: bool = T
     segments = jnp.concatenate([walls, _box_edges(boxes)])
     seg_mask = jnp.concatenate([data.wall_mask, jnp.repeat(data.box_mask, 4)])
     return Scene(segments=segments, segment_mask=seg_mask, circles=discs, circle_mask=data.disc_mask,
-                 bounds=data.bounds, boxes=boxes, box_mask=data.box_mask)
+                 bounds=data.bounds, boxes=boxes, box_mask=data.box_mask, arena_walls=True)

@@ -127,7 +127,8 @@ def point_segment_distance(px: jax.Array, py: jax.Array, seg: jax.Array) -> jax.
 def static_clearance(scene: Scene, p: jax.Array) -> jax.Array:
     """Distance from points p (..., 2) to the nearest static surface (segments, disc rims). (...)
 
-    Negative inside a disc or a box. Masked geometry counts as infinitely far.
+    Negative inside a disc or a box, and outside the arena when `scene.arena_walls`. Masked
+    geometry counts as infinitely far.
     """
     return static_clearance_xy(scene, p[..., 0], p[..., 1])
 
@@ -139,7 +140,13 @@ def static_clearance_xy(scene: Scene, px: jax.Array, py: jax.Array) -> jax.Array
 
 def _static_clearance_xy(scene: Scene, px: jax.Array, py: jax.Array) -> jax.Array:
     best = jnp.full(px.shape, FAR, jnp.float32)
-    for j in range(scene.segments.shape[0]):
+    first = 0
+    if scene.arena_walls:  # Four subtractions instead of four point-segment distances (exact inside).
+        b, m = scene.bounds, scene.segment_mask
+        for j, gap in enumerate((py - b[1], b[2] - px, b[3] - py, px - b[0])):  # bottom, right, top, left.
+            best = jnp.minimum(best, jnp.where(m[j], gap, FAR))
+        first = 4
+    for j in range(first, scene.segments.shape[0]):
         d = point_segment_distance(px, py, scene.segments[j])
         best = jnp.minimum(best, jnp.where(scene.segment_mask[j], d, FAR))
     for j in range(scene.circles.shape[0]):

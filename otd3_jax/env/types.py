@@ -132,6 +132,10 @@ class Scene:
     # Boxes again as (cx, cy, w, h), so that their *interior* counts as inside geometry.
     boxes: jax.Array = struct.field(default_factory=lambda: jnp.zeros((0, 4), jnp.float32))  # (max_boxes, 4)
     box_mask: jax.Array = struct.field(default_factory=lambda: jnp.zeros((0,), bool))  # (max_boxes,)
+    # Static: segments[0:4] are the edges of `bounds` (bottom, right, top, left, as `arena_walls`
+    # makes them), as in every scenario's scene. Queries then treat them as the box they form:
+    # a ray from inside exits it at min over two axes, a point inside is min(four gaps) from it.
+    arena_walls: bool = struct.field(pytree_node=False, default=False)
 
 
 @struct.dataclass
