@@ -6,10 +6,12 @@
 
 Keys: run_dir (a run directory or a policy folder, e.g. `pretrained/otd3`), scenario (eval-1 | eval-2 |
 eval-3 | all | any preset | a YAML path), targets (consecutive targets per copy, 100), copies (16),
-seed (evaluation seed, 0), out_dir (default <run_dir>/eval), gif (true: also a GIF per scenario).
+seed (evaluation seed, 0), out_dir (default <run_dir>/eval), gif (true: also a GIF per scenario),
+and env.<option>=<value> to evaluate under other env options than the policy trained with (e.g.
+env.safety_fallback=evade, env.lidar_noise_std=0.02; the observation layout must stay the same).
 Writes <out_dir>/<scenario>/table.md and table.csv and prints each table. The policy runs with the
-env options it was trained with (safety filter included); a run with several seeds is evaluated
-seed by seed and its interval is over seeds, otherwise over copies.
+env options it was trained with (safety filter included) unless env.* says otherwise; a run with
+several seeds is evaluated seed by seed and its interval is over seeds, otherwise over copies.
 """
 
 from __future__ import annotations
@@ -31,13 +33,16 @@ class EvalConfig:
     seed: int = 0
     out_dir: str = ""
     gif: bool = False
+    env: tuple[str, ...] = ()  # env.<option>=<value> pairs, applied to the policy's training config.
 
 
 def parse(argv: list[str]) -> EvalConfig:
     """EvalConfig from `key=value` overrides; ValueError names a bad key or value."""
     from otd3_jax.learner.config import merge_overrides
 
-    cfg = merge_overrides(EvalConfig, argv, what="argument")
+    env = tuple(a for a in argv if a.startswith("env."))
+    cfg = merge_overrides(EvalConfig, [a for a in argv if not a.startswith("env.")], what="argument")
+    cfg.env = env
     if not cfg.run_dir:
         raise ValueError("run_dir= is required (a run directory or a policy folder such as pretrained/otd3)")
     if not os.path.exists(cfg.run_dir):
@@ -46,6 +51,8 @@ def parse(argv: list[str]) -> EvalConfig:
         raise ValueError(f"targets={cfg.targets} is invalid: must be >= 1")
     if cfg.copies < 1:
         raise ValueError(f"copies={cfg.copies} is invalid: must be >= 1")
+    if cfg.gif and cfg.env:
+        raise ValueError(f"gif=true renders with the trained env options; drop it or the env options {list(cfg.env)}")
     return cfg
 
 
@@ -60,8 +67,10 @@ def scenarios_of(name: str) -> list[str]:
 
 
 def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies: int = 16, seed: int = 0,
-                    log=print) -> dict:
+                    log=print, env_overrides: tuple[str, ...] = ()) -> dict:
     """Run the protocol for the policy at `path` on each scenario.
+
+    `env_overrides`: `env.<option>=<value>` pairs changing the env options the policy trained with.
 
     Returns {scenario: Attempts} with fields (copies, targets), or (seeds, copies, targets) for a
     multi-seed run, plus "_config" (the run's TrainConfig) and "_env" (the env used).
@@ -70,12 +79,18 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
 
     from otd3_jax import env as E
     from otd3_jax.evaluate import make_protocol
-    from otd3_jax.learner.config import env_kwargs
-    from otd3_jax.learner.run import enable_compilation_cache, load_policy
+    from otd3_jax.learner.config import env_kwargs, merge_overrides, validate
+    from otd3_jax.learner.run import enable_compilation_cache, load_policy, policy_config
 
     enable_compilation_cache()
-    params, cfg, policy = load_policy(path)
+    cfg = trained_cfg = policy_config(path)
+    if env_overrides:  # Checked before anything loads or compiles.
+        cfg = validate(merge_overrides(cfg, list(env_overrides), what="env option"))
+        changed = {k for k, v in env_kwargs(cfg).items() if env_kwargs(trained_cfg)[k] != v}
+        if changed & {"num_beams", "obs_bins", "lidar_history", "action_mode"}:
+            raise ValueError(f"{sorted(changed)}: these change the observation or action the policy was trained on")
     env = E.make(scenarios[0], share_with=tuple(scenarios), **env_kwargs(cfg))
+    params, _, policy = load_policy(path)
     protocol = make_protocol(env, policy, targets=targets, copies=copies)
     if cfg.num_seeds > 1:  # Same evaluation key for every seed: common random numbers.
         protocol = jax.jit(jax.vmap(protocol, in_axes=(0, None, None)))
@@ -102,13 +117,14 @@ def main(argv: list[str] | None = None) -> int:
     from otd3_jax.evaluate import summarize, write_tables
 
     try:
-        res = evaluate_policy(cfg.run_dir, names, cfg.targets, cfg.copies, cfg.seed)
+        res = evaluate_policy(cfg.run_dir, names, cfg.targets, cfg.copies, cfg.seed, env_overrides=cfg.env)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     tcfg, env = res["_config"], res["_env"]
     out_dir = cfg.out_dir or os.path.join(cfg.run_dir, "eval")
     label = f"{tcfg.algo}" + (f" ({tcfg.num_seeds} seeds)" if tcfg.num_seeds > 1 else "")
+    label += "".join(f", {o}" for o in cfg.env)
     for name in names:
         rows = {label: summarize(res[name], env.params.dt)}
         scen = os.path.splitext(os.path.basename(name))[0]

@@ -56,6 +56,8 @@ ABLATIONS = {
                          "learner.tau=0.005"],
     "otd3-her-future": ["algo=otd3", "her.strategy=future", "her.k=4"],
     "otd3-paper-reward": ["algo=otd3", "env.reward.near_threshold=0.22"],
+    # Not the paper's filter (D6 holds the pose): steps away from pedestrians instead.
+    "otd3-evade": ["algo=otd3", "env.safety_fallback=evade"],
 }
 CONFIGS = {**MAIN, **ABLATIONS}
 LABELS = {"otd3": "O-TD3", "td3": "TD3", "dqn": "DQN"}

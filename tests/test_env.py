@@ -529,6 +529,42 @@ def test_safety_filter_straight_at_a_wall(env_b, step_b, start):
     assert np.all(overrides[-1] == 1.0) and np.all(overrides[0] == 0.0)
 
 
+def test_evade_fallback_steps_away_from_an_oncoming_pedestrian(start):
+    """`safety_fallback=evade`: a pedestrian about to walk into a robot standing still makes it move away;
+    "stop" (D6) sees the pedestrian's current disc as clear and lets it be walked into; a safe action
+    passes unchanged; boxed in, the robot stops."""
+    es0 = jax.tree.map(lambda x: x[0], start.pipeline_state)
+    sc = jax.tree.map(lambda x: x[0], walls_only(start))
+    peds = es0.peds.replace(pos=jnp.zeros_like(es0.peds.pos).at[0].set([4.6, 4.0]),
+                            vel=jnp.zeros_like(es0.peds.vel).at[0].set([-0.6, 0.0]),
+                            mask=jnp.zeros_like(es0.peds.mask).at[0].set(True))
+    es = es0.replace(pose=jnp.array([4.0, 4.0, 0.3]), scene=sc, peds=peds)
+    zero = jnp.zeros(3)
+
+    def run(fallback, state, body):
+        e = make("train-crowded", safety_filter=True, safety_fallback=fallback)
+        return jax.jit(e.safety_filter)(state, body, kinematics.execute(body / jnp.array([0.5, 0.5, 2.0]), e.params)[1])
+
+    b, w, over = run("stop", es, zero)
+    assert not bool(over) and np.allclose(b, 0.0)  # The current disc is 0.35 m off: "safe".
+    b, w, over = run("evade", es, zero)
+    assert bool(over)
+    world = np.asarray(kinematics.body_to_world(b, es.pose[2]))
+    assert world[0] < -0.3 and np.abs(w).max() > 0  # Moves away from the pedestrian (it comes from +x).
+    pred = np.asarray(kinematics.integrate(es.pose, b, 0.25)[:2])
+    assert np.hypot(*(pred - np.array([4.6 - 0.15, 4.0]))) - 0.25 >= 0.25  # Clear of its predicted disc.
+    # A safe action away from it is executed as it is.
+    away = jnp.array([-0.5 * np.cos(0.3), 0.5 * np.sin(0.3), 0.0])  # World (-0.5, 0) in the body frame.
+    b, _, over = run("evade", es, away)
+    assert not bool(over) and np.allclose(b, away, atol=1e-5)
+    # Boxed in by a ring of six pedestrians: no candidate is safe, so zero twist.
+    ring = 4.0 + 0.48 * np.stack([np.cos(np.arange(6) * np.pi / 3), np.sin(np.arange(6) * np.pi / 3)], -1)
+    boxed = es.replace(peds=peds.replace(pos=jnp.asarray(ring, jnp.float32), vel=jnp.zeros_like(peds.vel),
+                                         mask=jnp.ones_like(peds.mask)))
+    b, w, over = run("evade", boxed, jnp.array([0.5, 0.0, 0.0]))
+    assert bool(over) and np.allclose(b, 0.0) and np.allclose(w, 0.0)
+
+
 def test_social_force_keeps_pedestrians_in_bounds(env_b, rollout_b):
     r, p = rollout_b, env_b.params
     assert p.ped_model == "social_force"

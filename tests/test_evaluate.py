@@ -139,3 +139,25 @@ def test_follow_goals_visits_the_same_goals_in_order():
     hit = np.nonzero(reached)[0][:3] + 1
     pos = np.asarray(states.pipeline_state.pose[hit, :2])
     assert np.all(np.linalg.norm(pos - np.asarray(goals), axis=-1) < env.params.goal_radius)
+
+
+def test_evaluate_command_env_options_are_checked_before_compiling(tmp_path):
+    """experiments.evaluate env.<option>=: a bad value, an option that changes the observation, and gif=
+    with env options each raise a ValueError naming it, before anything compiles."""
+    from conftest import CompileCounter
+    from experiments.evaluate import evaluate_policy, parse
+
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrained", "otd3")
+    cfg = parse([f"run_dir={root}", "scenario=eval-3", "env.safety_fallback=evade"])
+    assert cfg.env == ("env.safety_fallback=evade",) and cfg.scenario == "eval-3"
+    with pytest.raises(ValueError, match="gif=true"):
+        parse([f"run_dir={root}", "gif=true", "env.safety_fallback=evade"])
+    with CompileCounter() as compiles:
+        with pytest.raises(ValueError, match=r"\['obs_bins'\]"):
+            evaluate_policy(root, ["eval-3"], targets=2, copies=2, env_overrides=("env.obs_bins=0",), log=lambda *_: None)
+        with pytest.raises(ValueError, match=r"safety_fallback='dodge'"):
+            evaluate_policy(root, ["eval-3"], targets=2, copies=2, env_overrides=("env.safety_fallback=dodge",),
+                            log=lambda *_: None)
+        with pytest.raises(ValueError, match=r"env option.*bogus"):
+            evaluate_policy(root, ["eval-3"], targets=2, copies=2, env_overrides=("env.bogus=1",), log=lambda *_: None)
+    assert compiles.count == 0

@@ -274,6 +274,7 @@ def test_overrides_reach_params_scenario_and_coefs():
     (lambda: make("train-crowded", max_peds=1), r"max_peds=1"),
     (lambda: make("train-crowded", action_mode="tank"), r"'tank'"),
     (lambda: make("train-crowded", ped_model="flocking"), r"'flocking'"),
+    (lambda: make("train-crowded", safety_fallback="dodge"), r"safety_fallback='dodge'.*\('stop', 'evade'\)"),
     (lambda: make("train-crowded", num_peds=-1), r"-1"),
     (lambda: make("train-crowded", arena=(8.0, -1.0)), r"arena=\(8\.0, -1\.0\)"),
     (lambda: scenarios.ScenarioSpec("neg", discs=((1.0, 1.0, -0.3),)), r"radius -0\.3"),

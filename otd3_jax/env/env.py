@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from otd3_jax.env import fastrand
 from otd3_jax._quiet import Env, State
@@ -33,10 +34,11 @@ from otd3_jax._quiet import Env, State
 from otd3_jax.env import kinematics, lidar, observation, pedestrians
 from otd3_jax.env.reward import reward as compute_reward
 from otd3_jax.env.scenarios import ScenarioSpec, sample_scene, to_data
-from otd3_jax.env.scene import (inside_bounds, materialize, ped_clearance, ped_clearance_xy, pick_best,
+from otd3_jax.env.scene import (FAR, inside_bounds, materialize, ped_clearance, ped_clearance_xy, pick_best,
                                 static_clearance, static_clearance_xy)
 from otd3_jax.env.types import EnvParams, EnvState, RewardCoefs, ScenarioData, Scene
 
+EVADE_DIRECTIONS = 8  # Candidate escape translations of the "evade" safety fallback.
 METRIC_KEYS = ("goals", "static_collisions", "ped_collisions", "timeouts", "overrides", "episodes")
 
 
@@ -186,9 +188,7 @@ class NavEnv(Env):
         body, wheels = kinematics.execute(action, p)
         overridden = jnp.zeros((), bool)
         if p.safety_filter:
-            overridden = ~self.is_safe(es, body)
-            body = jnp.where(overridden, 0.0, body)
-            wheels = jnp.where(overridden, 0.0, wheels)
+            body, wheels, overridden = self.safety_filter(es, body, wheels)
 
         # SUBSTEPS: robot and pedestrians move; collisions checked at every substep (D2).
         sub_dt = p.dt / p.substeps
@@ -271,11 +271,48 @@ class NavEnv(Env):
     # ------------------------------------------------------------------ helpers
     def is_safe(self, es: EnvState, body: jax.Array) -> jax.Array:
         """Safety filter (D6, Algorithm 1 lines 10-14): is the pose predicted after dt free? ()"""
+        return self._predicted_clearance(es, body)[0]
+
+    def _predicted_clearance(self, es: EnvState, body: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(safe, pedestrian clearance) () of the pose predicted after dt under twist `body` (3,).
+
+        "stop" checks pedestrians' current discs (D6); "evade" also where they will be after dt at
+        their current velocity, so that the filter acts before a pedestrian reaches the robot.
+        """
         p = self.params
         pred = kinematics.integrate(es.pose, body, p.dt)[:2]
         need = p.robot_radius + p.safety_margin
-        return (inside_bounds(es.scene, pred, need) & (static_clearance(es.scene, pred) >= need)
-                & (ped_clearance(es.peds, pred, p.ped_radius) >= need))
+        ped = ped_clearance(es.peds, pred, p.ped_radius)
+        if p.safety_fallback == "evade":
+            ahead = es.peds.replace(pos=es.peds.pos + es.peds.vel * p.dt)
+            ped = jnp.minimum(ped, ped_clearance(ahead, pred, p.ped_radius))
+        safe = inside_bounds(es.scene, pred, need) & (static_clearance(es.scene, pred) >= need) & (ped >= need)
+        return safe, ped
+
+    def safety_filter(self, es: EnvState, body: jax.Array, wheels: jax.Array
+                      ) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(body, wheels, overridden): the twist executed for the policy's `body` twist (3,) (D6).
+
+        An unsafe twist is replaced by zero velocity ("stop", the paper's hold-pose rule) or, with
+        "evade", by the safe one of EVADE_DIRECTIONS full-speed body-frame translations (and zero)
+        whose predicted pose is farthest from the pedestrians; zero when none is safe. A stopped
+        robot is still walked into by pedestrians that do not see it (most eval-3 failures).
+        """
+        p = self.params
+        safe, _ = self._predicted_clearance(es, body)
+        if p.safety_fallback == "stop":
+            return jnp.where(safe, body, 0.0), jnp.where(safe, wheels, 0.0), ~safe
+        best_b, best_w = jnp.zeros(3, jnp.float32), jnp.zeros(3, jnp.float32)
+        ok, clear = self._predicted_clearance(es, best_b)
+        best = jnp.where(ok, clear, -FAR)
+        # A unicycle cannot translate sideways: its only escape is straight ahead.
+        for k in range(EVADE_DIRECTIONS if p.action_mode == "omni" else 1):
+            ang = 2.0 * np.pi * k / EVADE_DIRECTIONS
+            b, w = kinematics.execute(jnp.asarray([np.cos(ang), np.sin(ang), 0.0][: p.action_size], jnp.float32), p)
+            ok, clear = self._predicted_clearance(es, b)
+            better = ok & (clear > best)
+            best, best_b, best_w = jnp.where(better, clear, best), jnp.where(better, b, best_b), jnp.where(better, w, best_w)
+        return jnp.where(safe, body, best_b), jnp.where(safe, wheels, best_w), ~safe
 
     def _respawn(self, seed: jax.Array, scenario: ScenarioData, coefs: RewardCoefs, scan: bool = True,
                  key: jax.Array | None = None) -> EnvState:

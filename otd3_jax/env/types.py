@@ -16,6 +16,7 @@ from flax import struct
 
 ACTION_MODES = ("omni", "unicycle")
 PED_MODELS = ("random_walk", "social_force")
+SAFETY_FALLBACKS = ("stop", "evade")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +52,10 @@ class EnvParams:
     # Safety filter (D6).
     safety_filter: bool = False
     safety_margin: float = 0.05
+    # What the filter executes instead of an unsafe action: "stop" (D6, the paper: zero velocity) or
+    # "evade" (also checks pedestrians where they will be after dt; moves to the free candidate
+    # pose farthest from them). See NavEnv.safety_filter.
+    safety_fallback: str = "stop"
     # Pedestrians (D9).
     ped_model: str = "random_walk"
     ped_radius: float = 0.25
@@ -99,6 +104,8 @@ class EnvParams:
                 raise ValueError(f"EnvParams.{name}={getattr(self, name)!r} is invalid: must be {allowed}")
         if self.action_mode not in ACTION_MODES:
             raise ValueError(f"EnvParams.action_mode={self.action_mode!r}: must be one of {ACTION_MODES}")
+        if self.safety_fallback not in SAFETY_FALLBACKS:
+            raise ValueError(f"EnvParams.safety_fallback={self.safety_fallback!r}: must be one of {SAFETY_FALLBACKS}")
         if self.ped_model not in PED_MODELS:
             raise ValueError(f"EnvParams.ped_model={self.ped_model!r}: must be one of {PED_MODELS}")
         if self.obs_bins and self.num_beams % self.obs_bins:

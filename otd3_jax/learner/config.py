@@ -35,6 +35,7 @@ class EnvConfig:
     episode_time: float = 60.0  # s simulated per goal attempt (D2).
     safety_filter: bool = False  # D6; on in the otd3 preset.
     safety_margin: float = 0.05
+    safety_fallback: str = "stop"  # D6 stop (hold pose, the paper) | evade (step away from pedestrians).
     # Reward coefficients (D4) to change, by `RewardCoefs` field name: env.reward.near_threshold=0.4.
     reward: dict[str, float] = field(default_factory=dict)
 

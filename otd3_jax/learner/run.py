@@ -103,6 +103,20 @@ def save_policy(run_dir: str, params: dict, cfg: C.TrainConfig) -> str:
     return path
 
 
+def _policy_dir(path: str) -> str:
+    """The folder holding config.yaml and params/ (`path` or `path`/policy); ValueError if none."""
+    if os.path.isdir(os.path.join(path, "policy")):
+        path = os.path.join(path, "policy")
+    if not os.path.exists(os.path.join(path, "config.yaml")) or not os.path.isdir(os.path.join(path, "params")):
+        raise ValueError(f"{path!r} holds no policy (expected config.yaml and params/ there or under policy/)")
+    return path
+
+
+def policy_config(path: str) -> C.TrainConfig:
+    """The TrainConfig a saved policy was trained with, read without loading (or compiling) anything."""
+    return C.from_yaml(os.path.join(_policy_dir(path), "config.yaml"))
+
+
 def load_policy(path: str):
     """(params, config, policy_fn) from a `policy/` folder (or a run directory holding one).
 
@@ -112,10 +126,7 @@ def load_policy(path: str):
     Raises:
       ValueError: no policy there.
     """
-    if os.path.isdir(os.path.join(path, "policy")):
-        path = os.path.join(path, "policy")
-    if not os.path.exists(os.path.join(path, "config.yaml")) or not os.path.isdir(os.path.join(path, "params")):
-        raise ValueError(f"{path!r} holds no policy (expected config.yaml and params/ there or under policy/)")
+    path = _policy_dir(path)
     cfg = C.from_yaml(os.path.join(path, "config.yaml"))
     tr = T.make_trainer(cfg)
     ck = _checkpointer()
