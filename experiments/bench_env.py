@@ -48,7 +48,6 @@ def main() -> None:
         ap.error("--pedestrians and --static must be >= 0")
 
     import jax
-    import jax.numpy as jnp
 
     from otd3_jax import env as E
 

@@ -96,7 +96,7 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
         protocol = jax.jit(jax.vmap(protocol, in_axes=(0, None, None)))
     out: dict = {"_config": cfg, "_env": env}
     for name in scenarios:
-        data = E.scenarios.to_data(E.get_spec(name), env.params)
+        data = env.scenario_data(name)
         t0 = time.perf_counter()
         out[name] = jax.device_get(protocol(params, jax.random.PRNGKey(seed), data))
         log(f"{name}: {copies} copies x {targets} targets in {time.perf_counter() - t0:.1f}s")

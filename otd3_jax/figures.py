@@ -578,7 +578,7 @@ def policy_gifs(runs: dict[str, str], scenarios: list[str], out_dir: str, seed: 
         os.makedirs(folder, exist_ok=True)
         goals, rollouts = None, {}
         for _, env, labels in envs:
-            data = E.scenarios.to_data(E.get_spec(name), env.params)
+            data = env.scenario_data(name)
             g, rs = trajectories(env, {lab: policies[lab] for lab in labels}, data, key, steps=steps)
             if goals is None:
                 goals = g

@@ -33,7 +33,7 @@ from otd3_jax._quiet import Env, State
 
 from otd3_jax.env import kinematics, lidar, observation, pedestrians
 from otd3_jax.env.reward import reward as compute_reward
-from otd3_jax.env.scenarios import ScenarioSpec, sample_scene, to_data
+from otd3_jax.env.scenarios import ScenarioSpec, get_spec, sample_scene, to_data
 from otd3_jax.env.scene import (FAR, inside_bounds, materialize, ped_clearance, ped_clearance_xy, pick_best,
                                 static_clearance, static_clearance_xy)
 from otd3_jax.env.types import EnvParams, EnvState, RewardCoefs, ScenarioData, Scene
@@ -112,6 +112,11 @@ class NavEnv(Env):
         self.scenario = to_data(spec, params)
         self.coefs = RewardCoefs() if coefs is None else coefs
         self.layout = observation.ObsLayout.of(params)
+
+    def scenario_data(self, name: str | ScenarioSpec) -> ScenarioData:
+        """Data of a scenario (preset name, YAML path or spec) in this env's shapes: pass it to
+        `reset_with` (curriculum stages, evaluation) without recompiling. ValueError if it does not fit."""
+        return to_data(name if isinstance(name, ScenarioSpec) else get_spec(name), self.params)
 
     # ------------------------------------------------------------------ brax Env interface
     @property

@@ -25,7 +25,6 @@ import optax
 from flax import struct
 
 from otd3_jax import env as E
-from otd3_jax.env.scenarios import get_spec, to_data
 from otd3_jax.learner import buffer as B
 from otd3_jax.learner import losses as L
 from otd3_jax.learner.config import TrainConfig, env_kwargs, eval_scenario_of, scenario_names, validate
@@ -123,7 +122,7 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
     columns = B.columns_for(cfg.buffer_size, N)
     if ours:  # Scenario data per copy (N, ...): a mixture assigns copy i to scenario i mod k.
         def per_copy(names):
-            datas = [to_data(get_spec(n), env.params) for n in names]
+            datas = [env.scenario_data(n) for n in names]
             idx = np.arange(N) % len(datas)
             return jax.tree.map(lambda *xs: jnp.stack(xs)[idx], *datas)
 
