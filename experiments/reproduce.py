@@ -216,13 +216,13 @@ def report(cfg: ReproConfig, trained: dict[str, dict], results: dict, machine_li
     for scen in EVAL:
         if scen in results:
             lines.append(table_markdown({_label(n): s for n, s in results[scen].items()}, title=scen))
-    lines += ["## Figures", "", "![training curves](figures/training_curves.png)", "",
-              "![success and time](figures/comparison.png)", ""]
-    if abl:
-        lines += ["![ablation training curves](figures/training_curves_ablations.png)", ""]
-    for scen in EVAL:
-        if os.path.exists(os.path.join(cfg.out_dir, "figures", scen, "paths.png")):
-            lines += [f"![{scen} paths and velocities](figures/{scen}/paths.png)", ""]
+    lines += ["## Figures", ""]
+    figs = [("training curves", "training_curves.png"), ("success and time", "comparison.png"),
+            ("ablation training curves", "training_curves_ablations.png")]
+    figs += [(f"{scen} paths and velocities", f"{scen}/paths.png") for scen in EVAL]
+    for title, rel in figs:  # Only those written (a subset run with `only=` makes fewer).
+        if os.path.exists(os.path.join(cfg.out_dir, "figures", rel)):
+            lines += [f"![{title}](figures/{rel})", ""]
     return "\n".join(lines) + "\n"
 
 
@@ -269,13 +269,15 @@ def main(argv: list[str] | None = None) -> int:
     # FIGURES
     fig_dir = os.path.join(cfg.out_dir, "figures")
     os.makedirs(fig_dir, exist_ok=True)
-    main_runs = {_label(n): trained[n]["run_dir"] for n in MAIN if n in trained}
+    # The three algorithms; with `only=` ablations alone, whatever was trained.
+    shown = [n for n in MAIN if n in trained] or list(trained)
+    main_runs = {_label(n): trained[n]["run_dir"] for n in shown}
     if main_runs:
         figures.training_curves(main_runs, os.path.join(fig_dir, "training_curves.png"))
     abl_runs = {n: trained[n]["run_dir"] for n in trained if n in ABLATIONS or n == "otd3"}
     if len(abl_runs) > 1:
         figures.training_curves(abl_runs, os.path.join(fig_dir, "training_curves_ablations.png"))
-    figures.comparison_bars({s: {_label(n): results[s][n] for n in trained if n in MAIN} for s in EVAL},
+    figures.comparison_bars({s: {_label(n): results[s][n] for n in shown} for s in EVAL},
                             os.path.join(fig_dir, "comparison.png"), paper=PAPER)
     if cfg.gifs and main_runs:
         for p in figures.policy_gifs(main_runs, list(EVAL), fig_dir, seed=cfg.eval_seed):
