@@ -1,0 +1,14 @@
+"""Entry points (`python -m experiments.<name>`)."""
+
+from __future__ import annotations
+
+import sys
+
+
+def command_args(argv: list[str] | None, doc: str | None) -> list[str] | None:
+    """A command's `key=value` arguments (default `sys.argv[1:]`), or None once `doc` is printed for -h/--help."""
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        print(doc)
+        return None
+    return argv

@@ -21,6 +21,8 @@ import sys
 import time
 from dataclasses import dataclass
 
+from experiments import command_args
+
 EVAL_SCENARIOS = ("eval-1", "eval-2", "eval-3")
 
 
@@ -86,7 +88,8 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
     cfg = trained_cfg = policy_config(path)
     if env_overrides:  # Checked before anything loads or compiles.
         cfg = validate(merge_overrides(cfg, list(env_overrides), what="env option"))
-        changed = {k for k, v in env_kwargs(cfg).items() if env_kwargs(trained_cfg)[k] != v}
+        before = env_kwargs(trained_cfg)
+        changed = {k for k, v in env_kwargs(cfg).items() if before[k] != v}
         if changed & {"num_beams", "obs_bins", "lidar_history", "action_mode"}:
             raise ValueError(f"{sorted(changed)}: these change the observation or action the policy was trained on")
     env = E.make(scenarios[0], share_with=tuple(scenarios), **env_kwargs(cfg))
@@ -104,9 +107,8 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if any(a in ("-h", "--help") for a in argv):
-        print(__doc__)
+    argv = command_args(argv, __doc__)
+    if argv is None:
         return 0
     try:
         cfg = parse(argv)

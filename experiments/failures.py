@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from experiments import command_args
+
 ROOM_WALLS = (2.7, 5.3)  # eval-1's interior walls (otd3_jax.env.scenarios.PRESETS["eval-1"]).
 
 
@@ -30,9 +32,8 @@ class FailConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if any(a in ("-h", "--help") for a in argv):
-        print(__doc__)
+    argv = command_args(argv, __doc__)
+    if argv is None:
         return 0
     from otd3_jax.learner.config import merge_overrides
 

@@ -29,6 +29,8 @@ import sys
 import time
 from dataclasses import dataclass, field
 
+from experiments import command_args
+
 # Settings every configuration shares (on top of its preset): the paper's curriculum
 # (train-static, then train-crowded) and the paper's observation (eq. 19). One reward coefficient
 # differs from D4: the near-obstacle penalty starts at 0.4 m clearance instead of 0.22 m, so that
@@ -227,9 +229,8 @@ def report(cfg: ReproConfig, trained: dict[str, dict], results: dict, machine_li
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if any(a in ("-h", "--help") for a in argv):
-        print(__doc__)
+    argv = command_args(argv, __doc__)
+    if argv is None:
         return 0
     try:
         cfg = parse(argv)

@@ -16,11 +16,12 @@ from __future__ import annotations
 
 import sys
 
+from experiments import command_args
+
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if any(a in ("-h", "--help") for a in argv):
-        print(__doc__)
+    argv = command_args(argv, __doc__)
+    if argv is None:
         return 0
     from otd3_jax.learner.config import parse_overrides
 

@@ -77,12 +77,13 @@ def step_batch(env: Env):
     return getattr(env, "step_batch", None) or jax.vmap(env.step)
 
 
-def replace_rows(mask: jax.Array, fn, base, chunk: int):
-    """`base` with its rows i where mask[i] replaced by fn's rows, computing fn only for those rows.
+def replace_rows(mask: jax.Array, fn, source, base, chunk: int):
+    """`base` with row i replaced by fn(row i of `source`) where mask[i], computing fn only for those rows.
 
     Args:
       mask: (n,) bool, the rows to replace.
-      fn: (chunk,) int32 row indices -> a pytree like `base` with leading axis chunk (the new rows).
+      fn: one row of `source` -> one row of `base` (vmapped over the gathered rows).
+      source: pytree of arrays with leading axis n, fn's input.
       base: pytree of arrays with leading axis n.
       chunk: rows per pass (static); passes run while rows are pending, none when mask is all False.
     """
@@ -91,7 +92,8 @@ def replace_rows(mask: jax.Array, fn, base, chunk: int):
     def one_pass(carry):
         pending, tree = carry
         idx = jnp.nonzero(pending, size=chunk, fill_value=n)[0]  # n: a padding slot, dropped below.
-        rows = fn(jnp.minimum(idx, n - 1))
+        safe = jnp.minimum(idx, n - 1)
+        rows = jax.vmap(fn)(jax.tree.map(lambda x: x[safe], source))
         tree = jax.tree.map(lambda t, r: t.at[idx].set(r, mode="drop"), tree, rows)
         return pending.at[idx].set(False, mode="drop"), tree
 
@@ -170,16 +172,14 @@ class NavEnv(Env):
         adv = jax.vmap(self._advance)(state.pipeline_state, action)
         n = adv["done"].shape[0]
         chunk = max(n // 16, min(n, 8)) if chunk is None else chunk
-        after = lambda idx: jax.vmap(self._after_episode)(jax.tree.map(lambda x: x[idx], adv))  # noqa: E731
-        nxt = replace_rows(adv["done"], after, adv["stepped"], chunk)
+        nxt = replace_rows(adv["done"], self._after_episode, adv, adv["stepped"], chunk)
         # One fence around the whole batch of scans: under vmap, a fence per copy becomes a while
         # loop with a per-copy predicate, i.e. a (n, num_beams) select and a zero fill per step.
         scan_all = lambda: jax.vmap(lambda s, k: self._scan(s, k, fence=False))(nxt, adv["k_noise"])  # noqa: E731
         ranges = materialize(scan_all, nxt.pose[:1, 0])
         out = jax.vmap(self._sense)(state.pipeline_state, adv, nxt, ranges)
         # obs equals last_obs except where an episode ended: observe only those rows again.
-        fresh = lambda idx: jax.vmap(self._observe)(jax.tree.map(lambda x: x[idx], out.pipeline_state))  # noqa: E731
-        return out.replace(obs=replace_rows(adv["done"], fresh, out.obs, chunk))
+        return out.replace(obs=replace_rows(adv["done"], self._observe, out.pipeline_state, out.obs, chunk))
 
     # ------------------------------------------------------------------ the three parts of a step
     def _advance(self, es: EnvState, action: jax.Array) -> dict:
@@ -307,13 +307,13 @@ class NavEnv(Env):
         safe, _ = self._predicted_clearance(es, body)
         if p.safety_fallback == "stop":
             return jnp.where(safe, body, 0.0), jnp.where(safe, wheels, 0.0), ~safe
-        best_b, best_w = jnp.zeros(3, jnp.float32), jnp.zeros(3, jnp.float32)
-        ok, clear = self._predicted_clearance(es, best_b)
-        best = jnp.where(ok, clear, -FAR)
-        # A unicycle cannot translate sideways: its only escape is straight ahead.
-        for k in range(EVADE_DIRECTIONS if p.action_mode == "omni" else 1):
-            ang = 2.0 * np.pi * k / EVADE_DIRECTIONS
-            b, w = kinematics.execute(jnp.asarray([np.cos(ang), np.sin(ang), 0.0][: p.action_size], jnp.float32), p)
+        zero = jnp.zeros(3, jnp.float32)
+        best, best_b, best_w = jnp.float32(-FAR), zero, zero
+        # Standing still first, then the translations; a unicycle's only one is straight ahead.
+        angles = 2.0 * np.pi * np.arange(EVADE_DIRECTIONS if p.action_mode == "omni" else 1) / EVADE_DIRECTIONS
+        candidates = [(zero, zero)] + [kinematics.execute(jnp.asarray([np.cos(a), np.sin(a), 0.0][: p.action_size],
+                                                                      jnp.float32), p) for a in angles]
+        for b, w in candidates:
             ok, clear = self._predicted_clearance(es, b)
             better = ok & (clear > best)
             best, best_b, best_w = jnp.where(better, clear, best), jnp.where(better, b, best_b), jnp.where(better, w, best_w)
