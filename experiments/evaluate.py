@@ -90,7 +90,7 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
         cfg = validate(merge_overrides(cfg, list(env_overrides), what="env option"))
         before = env_kwargs(trained_cfg)
         changed = {k for k, v in env_kwargs(cfg).items() if before[k] != v}
-        if changed & {"num_beams", "obs_bins", "lidar_history", "action_mode"}:
+        if changed & {"num_beams", "obs_bins", "lidar_history", "action_mode", "path_hint", "path_grid"}:
             raise ValueError(f"{sorted(changed)}: these change the observation or action the policy was trained on")
     env = E.make(scenarios[0], share_with=tuple(scenarios), **env_kwargs(cfg))
     params, _, policy = load_policy(path)

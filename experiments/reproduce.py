@@ -60,6 +60,11 @@ ABLATIONS = {
     "otd3-paper-reward": ["algo=otd3", "env.reward.near_threshold=0.22"],
     # Not the paper's filter (D6 holds the pose): steps away from pedestrians instead.
     "otd3-evade": ["algo=otd3", "env.safety_fallback=evade"],
+    # Not in the paper: the path hint (`otd3_jax.env.planner`) on top of the evasive filter; HER
+    # cannot relabel it, and rooms join the crowded layout in the second stage so that the hint
+    # is seen to differ from the goal's bearing.
+    "otd3-path": ["algo=otd3", "env.safety_fallback=evade", "env.path_hint=true", "her.strategy=none",
+                  "scenario=train-crowded+train-rooms"],
 }
 CONFIGS = {**MAIN, **ABLATIONS}
 LABELS = {"otd3": "O-TD3", "td3": "TD3", "dqn": "DQN"}

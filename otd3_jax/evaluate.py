@@ -235,15 +235,6 @@ def goal_sequence(env, key: jax.Array, scenario, n: int) -> tuple[jax.Array, Any
     return jnp.concatenate([st.pipeline_state.goal[None], goals]), st
 
 
-def set_goal(env, state, goal: jax.Array):
-    """A single-copy state with its current goal replaced (obs, d0 and start follow)."""
-    es = state.pipeline_state
-    d0 = jnp.linalg.norm(goal - es.pose[:2])
-    es = es.replace(goal=goal, d0=d0, start=es.pose[:2])
-    info = {**state.info, "d0": d0, "start": es.pose[:2]}
-    return state.replace(pipeline_state=es, obs=env.relabel(state.obs, goal), info=info)
-
-
 def follow_goals(env, policy: Callable, params, first_state, goals: jax.Array, steps: int):
     """Roll one robot through `goals` (n, 2) in order (after any episode end the next goal of the
     list is set; the list wraps around), deterministic policy, `steps` actions.
@@ -257,9 +248,9 @@ def follow_goals(env, policy: Callable, params, first_state, goals: jax.Array, s
         st, i = c
         nst = env.step(st, policy(params, st.obs[None])[0])
         i = i + (nst.done > 0)
-        nst = jax.lax.cond(nst.done > 0, lambda s: set_goal(env, s, goals[i.astype(jnp.int32) % n]), lambda s: s, nst)
+        nst = jax.lax.cond(nst.done > 0, lambda s: env.with_goal(s, goals[i.astype(jnp.int32) % n]), lambda s: s, nst)
         return (nst, i), nst
 
-    st0 = set_goal(env, first_state, goals[0])
+    st0 = env.with_goal(first_state, goals[0])
     _, states = jax.lax.scan(body, (st0, jnp.zeros((), jnp.float32)), None, length=steps)
     return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), st0, states)

@@ -11,7 +11,7 @@ lives in `brax.envs.base.State`. Vectorise with `env.step_batch` (= `jax.vmap(en
   the transition); equal to `state.obs` when the episode did not end. On a collision its lidar part
   is the previous step's scan (the transition is terminal, so it never feeds a bootstrap).
 - `state.info["overridden"]`: 1 when the safety filter replaced the action by zero velocity.
-- `state.info["d0"]`, `state.info["start"]`: the episode's initial goal distance and position.
+- `state.info["d0"]`, `state.info["start"]`: the episode's initial straight-line goal distance and position.
 - `state.metrics`: per-step counts `goals`, `static_collisions`, `ped_collisions`, `timeouts`,
   `overrides`, `episodes` (each 0 or 1 for one copy).
 
@@ -31,7 +31,7 @@ import numpy as np
 from otd3_jax.env import fastrand
 from otd3_jax._quiet import Env, State
 
-from otd3_jax.env import kinematics, lidar, observation, pedestrians
+from otd3_jax.env import kinematics, lidar, observation, pedestrians, planner
 from otd3_jax.env.reward import reward as compute_reward
 from otd3_jax.env.scenarios import ScenarioSpec, get_spec, sample_scene, to_data
 from otd3_jax.env.scene import (FAR, inside_bounds, materialize, ped_clearance, ped_clearance_xy, pick_best,
@@ -140,10 +140,10 @@ class NavEnv(Env):
     def reset_with(self, rng: jax.Array, scenario: ScenarioData, coefs: RewardCoefs | None = None) -> State:
         """`reset` for given scenario data (curriculum, evaluation) without recompiling."""
         coefs = self.coefs if coefs is None else coefs
-        es = self._respawn(rng, scenario, coefs)
+        es = self._with_path(self._respawn(rng, scenario, coefs))
         obs = self._observe(es)
         zero = jnp.zeros((), jnp.float32)
-        info = dict(truncation=zero, last_obs=obs, overridden=zero, d0=es.d0, start=es.start)
+        info = dict(truncation=zero, last_obs=obs, overridden=zero, d0=self._straight_d0(es), start=es.start)
         return State(pipeline_state=es, obs=obs, reward=zero, done=zero,
                      metrics={k: zero for k in METRIC_KEYS}, info=info)
 
@@ -236,7 +236,33 @@ class NavEnv(Env):
         next_goal = stepped.replace(goal=new_goal, d0=jnp.linalg.norm(new_goal - pose[:2]), start=pose[:2],
                                     t=jnp.zeros_like(stepped.t), collided=jnp.zeros((), bool))
         respawn = self._respawn(adv["k_respawn"], stepped.scenario, stepped.coefs, scan=False, key=stepped.key)
-        return jax.tree.map(lambda a, b: jnp.where(adv["collided"], a, b), respawn, next_goal)
+        return self._with_path(jax.tree.map(lambda a, b: jnp.where(adv["collided"], a, b), respawn, next_goal))
+
+    def _with_path(self, es: EnvState) -> EnvState:
+        """es with the path hint's field for its goal and d0 = the path length from its pose (path_hint only)."""
+        if not self.params.path_hint:
+            return es
+        field = planner.distance_field(es.scene, es.goal, self.params)
+        _, length = planner.waypoint(field, es.scene, es.pose[:2], es.goal, self.params)
+        return es.replace(path_field=field, d0=length)
+
+    def _straight_d0(self, es: EnvState) -> jax.Array:
+        """The episode's straight-line start distance (es.d0 is the path length with the path hint)."""
+        return jnp.linalg.norm(es.goal - es.start) if self.params.path_hint else es.d0
+
+    def with_goal(self, state: State, goal: jax.Array) -> State:
+        """A single-copy state whose current episode is restarted from its pose towards `goal` (2,)."""
+        es = state.pipeline_state
+        es = self._with_path(es.replace(goal=goal, d0=jnp.linalg.norm(goal - es.pose[:2]), start=es.pose[:2],
+                                        t=jnp.zeros_like(es.t)))
+        info = {**state.info, "d0": self._straight_d0(es), "start": es.start}
+        return state.replace(pipeline_state=es, obs=self._observe(es), info=info)
+
+    def _guide(self, es: EnvState, pose: jax.Array) -> tuple[jax.Array, jax.Array] | tuple[None, None]:
+        """(aim, path length) of the path hint at `pose` for es's goal; (None, None) without it."""
+        if not self.params.path_hint:
+            return None, None
+        return planner.waypoint(es.path_field, es.scene, pose[:2], es.goal, self.params)
 
     def _scan(self, es: EnvState, key: jax.Array, fence: bool = True) -> jax.Array:
         """The lidar scan (num_beams,) from es's pose, scene and pedestrians."""
@@ -254,22 +280,24 @@ class NavEnv(Env):
         # One scan serves both the transition and the next state: unless the robot collided, both
         # have the same pose, scene and pedestrians.
         ranges = self._scan(nxt, adv["k_noise"]) if ranges is None else ranges
+        aim, length = self._guide(es, stepped.pose)
         r, _ = compute_reward(stepped.pose, stepped.twist, jnp.min(ranges), es.goal, es.d0, collided, es.coefs,
-                              p.robot_radius, p.v_max, p.goal_radius)
+                              p.robot_radius, p.v_max, p.goal_radius, aim, length)
         hist = es.lidar_hist
         if p.lidar_history:  # Shift in the scan this step started from; a respawn starts a fresh history.
             hist = jnp.concatenate([observation.pooled(es.lidar, p)[None], es.lidar_hist[:-1]])
             fresh = jnp.broadcast_to(observation.pooled(ranges, p), hist.shape)
             nxt = nxt.replace(lidar_hist=jnp.where(collided, fresh, hist))
         nxt = nxt.replace(lidar=ranges)
-        last_obs = self._observe(stepped.replace(lidar=jnp.where(collided, es.lidar, ranges), lidar_hist=hist))
+        last_obs = self._observe(stepped.replace(lidar=jnp.where(collided, es.lidar, ranges), lidar_hist=hist),
+                                 None if aim is None else observation.guide_features(stepped.pose, aim, length))
 
         fl = lambda x: x.astype(jnp.float32)  # noqa: E731
         metrics = dict(goals=fl(adv["arrived"]), static_collisions=fl(adv["hit_static"]),
                        ped_collisions=fl(adv["hit_ped"]), timeouts=fl(adv["timeout"]),
                        overrides=fl(adv["overridden"]), episodes=fl(done))
-        info = dict(truncation=fl(adv["timeout"]), last_obs=last_obs, overridden=fl(adv["overridden"]), d0=nxt.d0,
-                    start=nxt.start)
+        info = dict(truncation=fl(adv["timeout"]), last_obs=last_obs, overridden=fl(adv["overridden"]),
+                    d0=self._straight_d0(nxt), start=nxt.start)
         return State(pipeline_state=nxt, obs=last_obs, reward=r.astype(jnp.float32), done=fl(done),
                      metrics=metrics, info=info)
 
@@ -343,13 +371,17 @@ class NavEnv(Env):
         hist = jnp.zeros((0, p.lidar_obs_size), jnp.float32)
         if p.lidar_history:
             hist = jnp.broadcast_to(observation.pooled(ranges, p), (p.lidar_history, p.lidar_obs_size))
-        return EnvState(lidar_hist=hist, pose=pose, twist=z3, wheel_speeds=z3, goal=goal, d0=jnp.linalg.norm(goal - pose[:2]),
+        G = p.path_grid if p.path_hint else 0
+        return EnvState(lidar_hist=hist, path_field=jnp.zeros((G, G), jnp.float32), pose=pose, twist=z3, wheel_speeds=z3, goal=goal, d0=jnp.linalg.norm(goal - pose[:2]),
                         start=pose[:2], t=jnp.zeros((), jnp.int32), collided=jnp.zeros((), bool), lidar=ranges,
                         scene=scene, peds=peds, scenario=scenario, coefs=coefs, key=key_state)
 
-    def _observe(self, es: EnvState) -> jax.Array:
+    def _observe(self, es: EnvState, guide: jax.Array | None = None) -> jax.Array:
+        """es's observation; `guide`: its path-hint block when the caller has it."""
+        if self.params.path_hint and guide is None:
+            guide = observation.guide_features(es.pose, *self._guide(es, es.pose))
         return observation.observe(es.pose, es.twist, es.wheel_speeds, es.collided, es.lidar, es.goal, self.params,
-                                   es.lidar_hist)
+                                   es.lidar_hist, guide)
 
     # ------------------------------------------------------------------ relabelling API (for HER)
     def achieved_goal(self, obs: jax.Array) -> jax.Array:

@@ -12,11 +12,14 @@ Layout of the flat float32 vector (L = obs_bins, or num_beams when obs_bins = 0)
 | [10]           | collision flag                                       | 0 / 1            |
 | [11:11+L]      | lidar, min-pooled into L sectors                     | / max_range      |
 | [11+L:11+M]    | the H = lidar_history previous scans, newest first   | / max_range      |
-| [11+M:13+M]    | goal x, y (world)                                    | / POS_SCALE      |
-| [13+M]         | goal distance                                        | / POS_SCALE      |
-| [14+M:16+M]    | cos e, sin e: goal bearing in the robot frame        | -                |
+| [11+M:11+N]    | path hint (path_hint only): cos, sin of the waypoint | -                |
+|                | bearing in the robot frame, path length left         | / POS_SCALE      |
+| [11+N:13+N]    | goal x, y (world)                                    | / POS_SCALE      |
+| [13+N]         | goal distance                                        | / POS_SCALE      |
+| [14+N:16+N]    | cos e, sin e: goal bearing in the robot frame        | -                |
 
-with M = (1 + H) * L (H = 0 by default: the paper's eq. 19, nothing in between).
+with M = (1 + H) * L (H = 0 by default: the paper's eq. 19, nothing in between) and N = M + 3 with
+the path hint (`planner`), else N = M.
 
 The goal block is last; `relabel` replaces it for a substitute goal and `relabel_reward` recomputes
 the reward from the observation alone (everything D4 needs is in it).
@@ -35,6 +38,7 @@ from otd3_jax.env.types import EnvParams, RewardCoefs
 
 POS_SCALE = 10.0
 GOAL_SIZE = 5
+GUIDE_SIZE = 3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,10 +47,11 @@ class ObsLayout:
 
     lidar_size: int
     history: int = 0
+    guided: bool = False
 
     @classmethod
     def of(cls, params: EnvParams) -> "ObsLayout":
-        return cls(params.lidar_obs_size, params.lidar_history)
+        return cls(params.lidar_obs_size, params.lidar_history, params.path_hint)
 
     position = slice(0, 2)
     velocity = slice(2, 4)
@@ -64,8 +69,13 @@ class ObsLayout:
         return slice(11 + self.lidar_size, 11 + (1 + self.history) * self.lidar_size)
 
     @property
-    def goal_block(self) -> slice:
+    def guide(self) -> slice:
         start = self.lidar_history.stop
+        return slice(start, start + (GUIDE_SIZE if self.guided else 0))
+
+    @property
+    def goal_block(self) -> slice:
+        start = self.guide.stop
         return slice(start, start + GOAL_SIZE)
 
     @property
@@ -82,18 +92,25 @@ def goal_features(pose: jax.Array, goal: jax.Array) -> jax.Array:
     )
 
 
+def guide_features(pose: jax.Array, aim: jax.Array, length: jax.Array) -> jax.Array:
+    """The path-hint block (3,): cos, sin of the bearing of `aim` (2,) from pose (3,), path length / POS_SCALE."""
+    e = goal_bearing(pose, aim)
+    return jnp.stack([jnp.cos(e), jnp.sin(e), length / POS_SCALE])
+
+
 def pooled(ranges: jax.Array, params: EnvParams) -> jax.Array:
     """The observation's lidar sectors (..., L) in metres from a raw scan (..., num_beams)."""
     return lidar.pool_sectors(ranges, params.obs_bins) if params.obs_bins else ranges
 
 
-def observe(pose, twist, wheels, collided, ranges, goal, params: EnvParams, history=None) -> jax.Array:
+def observe(pose, twist, wheels, collided, ranges, goal, params: EnvParams, history=None, guide=None) -> jax.Array:
     """Build the observation (layout above) from one copy's quantities.
 
     Args:
       pose: (3,); twist: (3,) world frame; wheels: (3,); collided: () bool;
       ranges: (num_beams,) raw lidar; goal: (2,);
       history: (lidar_history, L) previous pooled scans in metres (needed when lidar_history > 0).
+      guide: (3,) `guide_features` (needed with path_hint).
     Returns:
       (ObsLayout.size,) float32.
     """
@@ -108,6 +125,7 @@ def observe(pose, twist, wheels, collided, ranges, goal, params: EnvParams, hist
         wheels / kinematics.wheel_limit(params),
         collided.astype(jnp.float32)[None],
         beams / params.max_range,
+        *([guide] if params.path_hint else []),
         goal_features(pose, goal),
     ]).astype(jnp.float32)
 
@@ -134,8 +152,14 @@ def decode(obs: jax.Array, params: EnvParams) -> dict[str, jax.Array]:
                 collided=obs[..., lay.collision] > 0.5)
 
 
+def _no_path_hint(params: EnvParams) -> None:
+    if params.path_hint:  # The hint depends on the goal through a field the observation does not hold.
+        raise ValueError("goal relabelling (HER) is not possible with path_hint=True: use her.strategy=none")
+
+
 def relabel(obs: jax.Array, goal: jax.Array, params: EnvParams) -> jax.Array:
     """The observation (..., D) with its goal block recomputed for `goal` (..., 2)."""
+    _no_path_hint(params)
     lay = ObsLayout.of(params)
     return jnp.concatenate([obs[..., : lay.goal_block.start], goal_features(_pose(obs), goal)], -1)
 
@@ -150,6 +174,7 @@ def relabel_reward(next_obs: jax.Array, goal: jax.Array, d0: jax.Array, params: 
     Returns:
       (reward (...), arrived (...) bool), identical to what the env computes for that goal.
     """
+    _no_path_hint(params)
     coefs = RewardCoefs() if coefs is None else coefs
     lay = ObsLayout.of(params)
     pose = _pose(next_obs)

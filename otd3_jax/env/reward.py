@@ -22,21 +22,25 @@ def goal_bearing(pose: jax.Array, goal: jax.Array) -> jax.Array:
     return wrap_angle(jnp.arctan2(d[..., 1], d[..., 0]) - pose[..., 2])
 
 
-def shaping_reward(pose, twist, lidar_min, goal, d0, coefs: RewardCoefs, robot_radius: float, v_max: float):
+def shaping_reward(pose, twist, lidar_min, goal, d0, coefs: RewardCoefs, robot_radius: float, v_max: float,
+                   dist=None):
     """Eq. 22's dense terms (D4), without the terminal bonus.
 
     Args:
       pose: (..., 3) x, y, heading after the action.
       twist: (..., 3) executed world-frame vx, vy, omega.
       lidar_min: (...) nearest lidar range.
-      goal: (..., 2); d0: (...) goal distance when the episode began.
+      goal: (..., 2) the point headed for (bearing e, speed v_g); d0: (...) its distance when the episode began.
+      dist: (...) the distance d of the progress term; default |goal - position|. With the path hint,
+        `goal` is the waypoint and `dist` the path length left (d0 then the path length at the start).
     Returns:
       (...) reward.
     """
     to_goal = goal - pose[..., :2]
-    d = jnp.linalg.norm(to_goal, axis=-1)
+    line = jnp.linalg.norm(to_goal, axis=-1)
+    d = line if dist is None else dist
     e = goal_bearing(pose, goal)
-    v_g = jnp.sum(twist[..., :2] * to_goal, -1) / jnp.maximum(d, 1e-6)
+    v_g = jnp.sum(twist[..., :2] * to_goal, -1) / jnp.maximum(line, 1e-6)
     clearance = lidar_min - robot_radius
     return (
         -coefs.bearing * jnp.abs(e)
@@ -49,14 +53,17 @@ def shaping_reward(pose, twist, lidar_min, goal, d0, coefs: RewardCoefs, robot_r
 
 
 def reward(pose, twist, lidar_min, goal, d0, collided, coefs: RewardCoefs, robot_radius: float, v_max: float,
-           goal_radius: float) -> tuple[jax.Array, jax.Array]:
+           goal_radius: float, aim=None, dist=None) -> tuple[jax.Array, jax.Array]:
     """The full reward (D4) and the arrival flag.
 
     Collision takes precedence over arrival (a step that touches geometry is a failure).
+    `aim` (..., 2) and `dist` (...): the path hint's waypoint and path length left, used by the dense
+    terms instead of the goal and its distance (see `shaping_reward`); arrival is always at `goal`.
     Returns:
       (reward (...), arrived (...) bool).
     """
     arrived = (jnp.linalg.norm(goal - pose[..., :2], axis=-1) < goal_radius) & ~collided
-    dense = shaping_reward(pose, twist, lidar_min, goal, d0, coefs, robot_radius, v_max)
+    dense = shaping_reward(pose, twist, lidar_min, goal if aim is None else aim, d0, coefs, robot_radius, v_max,
+                           dist)
     r = jnp.where(collided, coefs.collision_penalty, jnp.where(arrived, coefs.goal_bonus, dense))
     return r, arrived

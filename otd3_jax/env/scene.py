@@ -133,9 +133,12 @@ def static_clearance(scene: Scene, p: jax.Array) -> jax.Array:
     return static_clearance_xy(scene, p[..., 0], p[..., 1])
 
 
-def static_clearance_xy(scene: Scene, px: jax.Array, py: jax.Array) -> jax.Array:
-    """`static_clearance` for coordinates given as two equal-shaped arrays (the fast layout)."""
-    return materialize(lambda: _static_clearance_xy(scene, px, py), px)
+def static_clearance_xy(scene: Scene, px: jax.Array, py: jax.Array, fence: bool = True) -> jax.Array:
+    """`static_clearance` for coordinates given as two equal-shaped arrays (the fast layout).
+
+    fence: compute it behind `materialize` (for several consumers); False for a single reduction.
+    """
+    return materialize(lambda: _static_clearance_xy(scene, px, py), px) if fence else _static_clearance_xy(scene, px, py)
 
 
 def _static_clearance_xy(scene: Scene, px: jax.Array, py: jax.Array) -> jax.Array:

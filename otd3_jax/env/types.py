@@ -56,6 +56,12 @@ class EnvParams:
     # "evade" (also checks pedestrians where they will be after dt; moves to the free candidate
     # pose farthest from them). See NavEnv.safety_filter.
     safety_fallback: str = "stop"
+    # Path hint (not in the paper; see `planner`): observe, and be rewarded along, the direction of a
+    # free path to the goal from a geodesic distance field over a path_grid x path_grid grid of the
+    # static map, looking up to path_lookahead cells ahead. Goal-dependent: rules out HER.
+    path_hint: bool = False
+    path_grid: int = 32
+    path_lookahead: int = 8
     # Pedestrians (D9).
     ped_model: str = "random_walk"
     ped_radius: float = 0.25
@@ -98,6 +104,8 @@ class EnvParams:
             ("max_peds", self.max_peds >= 0, ">= 0"),
             ("max_segments", self.max_segments >= 4 * self.max_boxes + 1, f">= 4 * max_boxes + 1 = {4 * self.max_boxes + 1}"),
             ("spawn_tries", self.spawn_tries >= 1, ">= 1"),
+            ("path_grid", 4 <= self.path_grid <= 256, "in [4, 256]"),
+            ("path_lookahead", 1 <= self.path_lookahead <= 32, "in [1, 32]"),
         ]
         for name, ok, allowed in checks:
             if not ok:
@@ -207,6 +215,7 @@ class EnvState:
     collided: jax.Array  # () bool: last step ended in a collision.
     lidar: jax.Array  # (num_beams,) last raw scan.
     lidar_hist: jax.Array  # (lidar_history, lidar_obs_size) previous pooled scans (m), newest first.
+    path_field: jax.Array  # (path_grid, path_grid) path lengths to the goal (m), or (0, 0) without path_hint.
     scene: Scene
     peds: Pedestrians
     scenario: ScenarioData

@@ -36,6 +36,10 @@ class EnvConfig:
     safety_filter: bool = False  # D6; on in the otd3 preset.
     safety_margin: float = 0.05
     safety_fallback: str = "stop"  # D6 stop (hold pose, the paper) | evade (step away from pedestrians).
+    # Not in the paper: observe and follow the direction of a free path to the goal (a geodesic field
+    # over a path_grid^2 grid of the static map, `otd3_jax.env.planner`). Needs her.strategy=none.
+    path_hint: bool = False
+    path_grid: int = 32
     # Reward coefficients (D4) to change, by `RewardCoefs` field name: env.reward.near_threshold=0.4.
     reward: dict[str, float] = field(default_factory=dict)
 
@@ -194,6 +198,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("her.strategy", cfg.her.strategy in HER_STRATEGIES, f"one of {HER_STRATEGIES}", cfg.her.strategy)
     _check("her.k", cfg.her.k >= 1, ">= 1", cfg.her.k)
     _check("her.ratio", 0.0 <= cfg.her.ratio <= 1.0, "in [0, 1]", cfg.her.ratio)
+    _check("her.strategy", not (cfg.env.path_hint and cfg.her.strategy != "none"),
+           "'none' with env.path_hint=true (the hint depends on the goal; a relabelled goal has none)", cfg.her.strategy)
     _check("curriculum.first_episodes", cfg.curriculum.first_episodes >= 0, ">= 0", cfg.curriculum.first_episodes)
     return cfg
 

@@ -1,0 +1,145 @@
+"""The path hint (optional, `EnvParams.path_hint`): a geodesic distance field over the static map, and
+the waypoint it gives the policy.
+
+Why: a reactive policy that only knows the straight-line bearing of its goal stalls behind a wall
+(eval-1's failures were time-outs behind the walls between rooms). With the hint it is also shown,
+and rewarded along (D4's bearing, progress and speed terms), the direction of a free path.
+
+- `distance_field(scene, goal, params)`: (G, G) path lengths (m) to the goal from the centre of each
+  cell of a G x G grid over the arena (G = `path_grid`), through cells whose centre has at least
+  robot_radius + PATH_MARGIN clearance to static geometry (8-neighbour wavefront; pedestrians are
+  ignored: they move). Occupied or unreachable cells hold FAR. Computed once per goal.
+- `waypoint(field, scene, position, goal, params)`: the point to head for and the path length left.
+  It is the goal itself when the straight line to it is free, else the farthest of the next
+  `path_lookahead` cells of the steepest-descent path from the robot's cell that the robot sees
+  along a free straight line (so the bearing is not quantised to the grid's 8 directions).
+
+"Free straight line": points sampled along it at most 2 * robot_radius apart all have clearance
+>= robot_radius + PATH_MARGIN, so no wall crosses it (a wall crossing the line passes within
+robot_radius of a sample).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from otd3_jax.env.scene import FAR, pick_best, static_clearance_xy
+from otd3_jax.env.types import EnvParams, Scene
+
+PATH_MARGIN = 0.05  # Clearance beyond the robot radius a path cell (and a free line) needs.
+_NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))  # (di_y, di_x).
+
+
+def _cells(bounds: jax.Array, grid: int) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Cell centres X, Y (G, G) (row = y index) and cell sizes hx, hy of a grid over `bounds`."""
+    hx, hy = (bounds[2] - bounds[0]) / grid, (bounds[3] - bounds[1]) / grid
+    centres = jnp.arange(grid, dtype=jnp.float32) + 0.5
+    X, Y = jnp.meshgrid(bounds[0] + centres * hx, bounds[1] + centres * hy, indexing="xy")
+    return X, Y, hx, hy
+
+
+def _steps(hx: jax.Array, hy: jax.Array) -> list[jax.Array]:
+    """Length of the move to each of the 8 neighbours, in `_NEIGHBOURS` order."""
+    return [jnp.sqrt((dx * hx) ** 2 + (dy * hy) ** 2) for dy, dx in _NEIGHBOURS]
+
+
+def free_cells(scene: Scene, params: EnvParams) -> jax.Array:
+    """(G, G) bool: cells whose centre has robot_radius + PATH_MARGIN clearance to static geometry."""
+    X, Y, _, _ = _cells(scene.bounds, params.path_grid)
+    return static_clearance_xy(scene, X, Y) >= params.robot_radius + PATH_MARGIN
+
+
+def distance_field(scene: Scene, goal: jax.Array, params: EnvParams) -> jax.Array:
+    """Path length (m) from each cell centre to `goal` (2,) through free cells. (G, G), FAR where none.
+
+    Seeds: free cells within goal_clearance of the goal (no geometry lies that close to a goal, so
+    their straight distance is their path length) and the cell holding the goal; then an
+    8-neighbour wavefront (Bellman-Ford sweeps until nothing changes).
+    """
+    G = params.path_grid
+    X, Y, hx, hy = _cells(scene.bounds, G)
+    free = free_cells(scene, params)
+    d_goal = jnp.sqrt((X - goal[0]) ** 2 + (Y - goal[1]) ** 2)
+    gi = jnp.clip(jnp.floor((goal - scene.bounds[:2]) / jnp.stack([hx, hy])).astype(jnp.int32), 0, G - 1)
+    seed = free & ((d_goal <= params.goal_clearance) | jnp.zeros((G, G), bool).at[gi[1], gi[0]].set(True))
+    steps = _steps(hx, hy)
+
+    def relax(D):
+        P = jnp.pad(D, 1, constant_values=FAR)
+        best = D
+        for (dy, dx), w in zip(_NEIGHBOURS, steps):
+            best = jnp.minimum(best, P[1 + dy: 1 + dy + G, 1 + dx: 1 + dx + G] + w)
+        return jnp.where(free, best, FAR)
+
+    def body(c):
+        D, _, i = c
+        new = relax(relax(D))  # Two sweeps per trip: fewer loop-condition checks.
+        return new, jnp.any(new < D), i + 1
+
+    D0 = jnp.where(seed, d_goal, FAR)
+    return jax.lax.while_loop(lambda c: c[1] & (c[2] < G * G), body, (D0, jnp.ones((), bool), 0))[0]
+
+
+def _line_free(scene: Scene, start: jax.Array, ends_x: jax.Array, ends_y: jax.Array, samples: int,
+               need: float) -> jax.Array:
+    """For lines start (2,) -> ends (T,): do `samples` points along each (excluding start) all have
+    clearance >= need? (T,) bool."""
+    f = jnp.asarray((np.arange(samples) + 1.0) / samples, jnp.float32)[:, None]  # (S, 1)
+    px = start[0] + f * (ends_x[None] - start[0])
+    py = start[1] + f * (ends_y[None] - start[1])
+    return jnp.all(static_clearance_xy(scene, px, py, fence=False) >= need, axis=0)
+
+
+def waypoint(field: jax.Array, scene: Scene, position: jax.Array, goal: jax.Array, params: EnvParams
+             ) -> tuple[jax.Array, jax.Array]:
+    """(aim (2,), path length left ()) for a robot at `position` (2,) heading for `goal` (2,).
+
+    aim = the goal when the straight line to it is free (then the length is the straight one), else
+    the farthest free-line-visible cell centre c among the next `path_lookahead` cells of the
+    descent path (length |position - c| + field[c]). Where no path exists, the goal.
+    """
+    G, K = params.path_grid, params.path_lookahead
+    b = scene.bounds
+    hx, hy = (b[2] - b[0]) / G, (b[3] - b[1]) / G
+    steps = _steps(hx, hy)
+    flat = field.reshape(-1)
+    ix = jnp.clip(jnp.floor((position[0] - b[0]) / hx).astype(jnp.int32), 0, G - 1)
+    iy = jnp.clip(jnp.floor((position[1] - b[1]) / hy).astype(jnp.int32), 0, G - 1)
+
+    def descend(c, _):  # DESCENT: to the neighbour through which the path from here is shortest, if lower.
+        ix, iy, here = c
+        best, bd, bx, by = jnp.float32(jnp.inf), here, ix, iy
+        for (dy, dx), w in zip(_NEIGHBOURS, steps):
+            ny, nx = iy + dy, ix + dx
+            inside = (nx >= 0) & (nx < G) & (ny >= 0) & (ny < G)
+            dn = jnp.where(inside, flat[jnp.clip(ny, 0, G - 1) * G + jnp.clip(nx, 0, G - 1)], FAR)
+            take = dn + w < best
+            best, bd = jnp.where(take, dn + w, best), jnp.where(take, dn, bd)
+            bx, by = jnp.where(take, nx, bx), jnp.where(take, ny, by)
+        down = bd < here  # At the goal's cells (a local minimum) the chain stays put.
+        c = jnp.where(down, bx, ix), jnp.where(down, by, iy), jnp.where(down, bd, here)
+        return c, (b[0] + (c[0] + 0.5) * hx, b[1] + (c[1] + 0.5) * hy, c[2])
+
+    # A scan, not an unrolled loop: unrolled, XLA's CPU fusion re-evaluates each step's index
+    # arithmetic inside every consumer, 8^K times (measured: a jitted reset never finished).
+    _, (cx, cy, cd) = jax.lax.scan(descend, (ix, iy, flat[iy * G + ix]), None, length=K)
+    cx, cy, cd = cx[::-1], cy[::-1], cd[::-1]  # Farthest first.
+    need = params.robot_radius + PATH_MARGIN
+    # VISIBILITY: sample spacing <= 2 robot radii (module docstring) for goals up to 1.5 goal_max_dist
+    # away, and for the chain (<= K cell diagonals long, 2K samples) with cells up to 0.57 m (G = 32
+    # covers an 18 m arena).
+    goal_free = _line_free(scene, position, goal[None, 0], goal[None, 1],
+                           max(2, math.ceil(1.5 * params.goal_max_dist / (2 * params.robot_radius))), need)[0]
+    seen = _line_free(scene, position, cx, cy, 2 * K, need)
+    seen = seen.at[-1].set(True)  # The nearest cell is the fallback.
+    ax, ay, ad = pick_best(seen, cx, cy, cd)
+    aim_c = jnp.stack([ax, ay])
+    len_c = jnp.linalg.norm(aim_c - position) + ad
+    direct = goal_free | (ad >= 0.5 * FAR)
+    aim = jnp.where(direct, goal, aim_c)
+    length = jnp.where(direct, jnp.linalg.norm(goal - position), len_c)
+    return aim, length

@@ -1,0 +1,198 @@
+"""The path hint (`otd3_jax.env.planner`): the distance field against a NumPy Dijkstra written here, the
+waypoint's analytic cases, and the env with `path_hint=True` (observation, reward, step_batch, errors).
+"""
+
+from __future__ import annotations
+
+import heapq
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import np_static_clearance
+from otd3_jax.env import make, planner, reward
+from otd3_jax.env.scene import FAR
+from otd3_jax.learner.config import parse_overrides
+
+
+@pytest.fixture(scope="module")
+def env1():
+    return make("eval-1", path_hint=True, safety_filter=True)
+
+
+@pytest.fixture(scope="module")
+def scene1(env1):
+    return env1.reset(jax.random.PRNGKey(0)).pipeline_state.scene  # eval-1 is a fixed layout.
+
+
+def np_field(scene, goal, params) -> np.ndarray:
+    """8-neighbour Dijkstra in float64 over the same free cells, seeded like `distance_field`."""
+    G = params.path_grid
+    b = np.asarray(scene.bounds, np.float64)
+    h = (b[2:] - b[:2]) / G
+    c = np.arange(G) + 0.5
+    X, Y = np.meshgrid(b[0] + c * h[0], b[1] + c * h[1], indexing="xy")
+    pts = np.stack([X, Y], -1).reshape(-1, 2)
+    clear = np_static_clearance(pts, scene.segments, scene.segment_mask, scene.circles, scene.circle_mask,
+                                scene.boxes, scene.box_mask).reshape(G, G)
+    free = clear >= params.robot_radius + planner.PATH_MARGIN
+    d_goal = np.hypot(X - goal[0], Y - goal[1])
+    gi = np.clip(np.floor((np.asarray(goal) - b[:2]) / h).astype(int), 0, G - 1)
+    seed = free & (d_goal <= params.goal_clearance)
+    seed[gi[1], gi[0]] |= free[gi[1], gi[0]]
+    D = np.where(seed, d_goal, np.inf)
+    heap = [(D[i, j], i, j) for i, j in zip(*np.nonzero(seed))]
+    heapq.heapify(heap)
+    while heap:
+        d, i, j = heapq.heappop(heap)
+        if d > D[i, j]:
+            continue
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                ni, nj = i + di, j + dj
+                if (di or dj) and 0 <= ni < G and 0 <= nj < G and free[ni, nj]:
+                    nd = d + np.hypot(di * h[1], dj * h[0])
+                    if nd < D[ni, nj]:
+                        D[ni, nj] = nd
+                        heapq.heappush(heap, (nd, ni, nj))
+    return D
+
+
+@pytest.mark.parametrize("goal", [(1.0, 1.0), (7.2, 6.9), (4.0, 4.0)])
+def test_distance_field_equals_dijkstra(env1, scene1, goal):
+    got = np.asarray(jax.jit(planner.distance_field, static_argnums=2)(scene1, jnp.asarray(goal), env1.params))
+    ref = np_field(scene1, goal, env1.params)
+    reach = np.isfinite(ref)
+    assert reach.sum() > 500  # eval-1's three rooms are joined: most cells are reachable.
+    np.testing.assert_allclose(got[reach], ref[reach], rtol=1e-5, atol=1e-4)
+    assert np.all(got[~reach] >= 0.5 * FAR)
+
+
+def test_distance_field_open_arena_is_near_euclidean():
+    env = make("eval-2", path_hint=True)
+    scene = env.reset(jax.random.PRNGKey(0)).pipeline_state.scene.replace(
+        circle_mask=jnp.zeros(2, bool))  # No discs: walls only.
+    goal = np.array([2.0, 3.0])
+    D = np.asarray(planner.distance_field(scene, jnp.asarray(goal), env.params))
+    G = env.params.path_grid
+    c = (np.arange(G) + 0.5) * 8.0 / G
+    X, Y = np.meshgrid(c, c, indexing="xy")
+    e = np.hypot(X - goal[0], Y - goal[1])
+    ok = D < 0.5 * FAR
+    assert ok.sum() == (G - 2) ** 2  # Only the ring of cells within 0.25 m of the walls is occupied.
+    # An 8-neighbour path is at most 1/cos(22.5 deg) = 1.0824 times the straight line.
+    assert np.all(D[ok] >= e[ok] - 1e-4) and np.all(D[ok] <= 1.0824 * e[ok] + 1e-4)
+
+
+def test_waypoint_open_line_is_the_goal(env1, scene1):
+    goal, pos = jnp.asarray([1.2, 6.5]), jnp.asarray([1.5, 4.0])  # The left room, nothing in between.
+    field = planner.distance_field(scene1, goal, env1.params)
+    aim, length = planner.waypoint(field, scene1, pos, goal, env1.params)
+    np.testing.assert_allclose(aim, goal)
+    np.testing.assert_allclose(length, np.linalg.norm(goal - pos), rtol=1e-6)
+
+
+def test_waypoint_behind_a_wall_heads_for_the_doorway(env1, scene1):
+    """eval-1: a wall at x = 2.7 with a doorway at y in [3.0, 4.2]; goal on the left, robot on the right."""
+    goal, pos = jnp.asarray([1.0, 1.0]), jnp.asarray([4.2, 2.6])
+    field = planner.distance_field(scene1, goal, env1.params)
+    aim, length = planner.waypoint(field, scene1, pos, goal, env1.params)
+    aim, length = np.asarray(aim), float(length)
+    # Up-left towards the doorway, not straight at the goal (down-left, through the wall).
+    assert aim[1] > 2.9 and aim[0] < 4.2
+    # The robot sees the waypoint along a free line (independent check with the NumPy clearance).
+    line = np.asarray(pos)[None] + np.linspace(0, 1, 50)[:, None] * (aim - np.asarray(pos))[None]
+    clear = np_static_clearance(line, scene1.segments, scene1.segment_mask, scene1.circles, scene1.circle_mask)
+    assert clear.min() >= env1.params.robot_radius
+    # Path length: |robot - waypoint| + the reference field at the waypoint's cell, and at least the
+    # polygon round the wall's end inflated by the robot radius (the pass above y = 3.25).
+    ref = np_field(scene1, np.asarray(goal), env1.params)
+    ij = np.floor(aim / 0.25).astype(int)
+    np.testing.assert_allclose(length, np.linalg.norm(aim - np.asarray(pos)) + ref[ij[1], ij[0]], rtol=1e-4)
+    corner = np.array([2.7, 3.25])
+    assert length > np.linalg.norm(corner - np.asarray(pos)) + np.linalg.norm(np.asarray(goal) - corner)
+    assert length > np.linalg.norm(np.asarray(goal) - np.asarray(pos)) + 1.0  # Clearly longer than straight.
+
+
+def test_waypoint_descends_the_field(env1, scene1):
+    """From random free positions, the path length left never exceeds the cell's field value + a cell."""
+    goal = jnp.asarray([7.0, 7.0])
+    field = planner.distance_field(scene1, goal, env1.params)
+    pts = np.random.default_rng(0).uniform(0.4, 7.6, (400, 2)).astype(np.float32)
+    clear = np_static_clearance(pts, scene1.segments, scene1.segment_mask, scene1.circles, scene1.circle_mask)
+    pts = pts[clear > 0.3]
+    aim, length = jax.vmap(lambda p: planner.waypoint(field, scene1, p, goal, env1.params))(jnp.asarray(pts))
+    ij = np.floor(pts / 0.25).astype(int)
+    cell = np.asarray(field)[ij[:, 1], ij[:, 0]]
+    fin = cell < 0.5 * FAR
+    assert fin.mean() > 0.9
+    assert np.all(np.asarray(length)[fin] <= cell[fin] + 0.36)  # |p - cell centre| <= half a diagonal.
+    assert np.all(np.asarray(length) >= np.linalg.norm(np.asarray(goal) - pts, axis=-1) - 1e-4)
+
+
+def test_env_observation_and_reward_with_path_hint(env1):
+    lay = env1.layout
+    assert env1.observation_size == make("eval-1").observation_size + 3
+    assert lay.guide.stop == lay.goal_block.start and lay.guide.stop - lay.guide.start == 3
+    st = jax.jit(env1.reset)(jax.random.PRNGKey(1))
+    es = st.pipeline_state
+    aim, length = planner.waypoint(es.path_field, es.scene, es.pose[:2], es.goal, env1.params)
+    np.testing.assert_allclose(es.d0, length, rtol=1e-6)  # d0: the path length at the start.
+    np.testing.assert_allclose(st.info["d0"], np.linalg.norm(es.goal - es.pose[:2]), rtol=1e-6)  # Straight.
+    e = reward.goal_bearing(es.pose, aim)
+    np.testing.assert_allclose(st.obs[lay.guide], [np.cos(e), np.sin(e), length / 10.0], rtol=1e-5, atol=1e-6)
+    # The step's reward is D4 taken along the hint: bearing / speed towards the aim, progress in path length.
+    a = jnp.asarray([0.5, 0.2, 0.1])
+    nst = jax.jit(env1.step)(st, a)
+    ns = nst.pipeline_state
+    aim2, len2 = planner.waypoint(es.path_field, es.scene, ns.pose[:2], es.goal, env1.params)
+    r = reward.shaping_reward(ns.pose, ns.twist, jnp.min(ns.lidar), aim2, es.d0, es.coefs, env1.params.robot_radius,
+                              env1.params.v_max, len2)
+    if not nst.done:
+        np.testing.assert_allclose(nst.reward, r, rtol=1e-5)
+
+
+def test_step_batch_with_path_hint_equals_vmapped_step(env1):
+    n = 64
+    env = make("eval-1", path_hint=True, safety_filter=True, max_episode_steps=4)
+    st = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(2), n))
+    step, batch = jax.jit(jax.vmap(env.step)), jax.jit(lambda s, a: env.step_batch(s, a, chunk=8))
+    rng, ends = np.random.default_rng(0), 0
+    for _ in range(10):
+        a = jnp.asarray(rng.uniform(-1, 1, (n, 3)), jnp.float32)
+        ref, got = step(st, a), batch(st, a)
+        for x, y in zip(jax.tree.leaves(ref), jax.tree.leaves(got)):
+            np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-6, atol=1e-6)
+        ends += int(ref.done.sum())
+        st = ref
+    assert ends >= n  # Every copy ended at least two episodes (4-step episodes): new fields were computed.
+    assert np.all(np.isfinite(np.asarray(st.obs)))
+
+
+def test_with_goal_restarts_the_episode(env1):
+    st = env1.reset(jax.random.PRNGKey(3))
+    goal = jnp.asarray([7.0, 1.0])
+    new = env1.with_goal(st, goal)
+    es = new.pipeline_state
+    np.testing.assert_allclose(es.goal, goal)
+    ref = planner.distance_field(es.scene, goal, env1.params)
+    np.testing.assert_allclose(es.path_field, ref)
+    np.testing.assert_allclose(new.obs, env1._observe(es))
+
+
+def test_path_hint_rules_out_her():
+    with pytest.raises(ValueError, match="her.strategy"):
+        parse_overrides(["algo=otd3", "env.path_hint=true"])  # The preset relabels with HER final.
+    cfg = parse_overrides(["algo=otd3", "env.path_hint=true", "her.strategy=none"])
+    assert cfg.env.path_hint
+    env = make("eval-1", path_hint=True)
+    with pytest.raises(ValueError, match="path_hint"):
+        env.relabel(jnp.zeros(env.observation_size), jnp.zeros(2))
+
+
+@pytest.mark.parametrize("kw", [dict(path_grid=2), dict(path_lookahead=0)])
+def test_bad_path_options(kw):
+    with pytest.raises(ValueError, match=next(iter(kw))):
+        make("eval-1", path_hint=True, **kw)
