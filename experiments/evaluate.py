@@ -8,7 +8,8 @@ Keys: run_dir (a run directory or a policy folder, e.g. `pretrained/otd3`), scen
 eval-3 | all | any preset | a YAML path), targets (consecutive targets per copy, 100), copies (16),
 seed (evaluation seed, 0), out_dir (default <run_dir>/eval), gif (true: also a GIF per scenario),
 and env.<option>=<value> to evaluate under other env options than the policy trained with (e.g.
-env.safety_fallback=evade, env.lidar_noise_std=0.02; the observation layout must stay the same).
+env.safety_fallback=evade, env.lidar_noise_std=0.02; the observation layout must stay the same, so
+num_beams, obs_bins, lidar_history, action_mode, path_hint and path_grid are refused).
 Writes <out_dir>/<scenario>/table.md and table.csv and prints each table. The policy runs with the
 env options it was trained with (safety filter included) unless env.* says otherwise; a run with
 several seeds is evaluated seed by seed and its interval is over seeds, otherwise over copies.

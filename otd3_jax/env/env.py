@@ -20,6 +20,12 @@ collision (terminal, -2500) or at the time limit (truncation). After arrival or 
 keeps its pose and gets the next goal from where it is; after a collision it respawns at a random
 free pose (with a freshly drawn scene when the scenario is randomised, and new pedestrians).
 Every copy draws from its own key: no cached first state is ever replayed.
+
+Path hint (`EnvParams.path_hint`, not in the paper, `otd3_jax.env.planner`): when a goal is set, a
+geodesic distance field over the static map is computed for it (`EnvState.path_field`); every step
+the observation also carries the bearing of the waypoint it gives and the path length left, and D4's
+bearing, speed and progress terms are taken towards that waypoint and along that length (`d0` is then
+the path length at the start; `info["d0"]` stays the straight-line distance).
 """
 
 from __future__ import annotations
