@@ -24,7 +24,7 @@ def env1():
 
 @pytest.fixture(scope="module")
 def scene1(env1):
-    return env1.reset(jax.random.PRNGKey(0)).pipeline_state.scene  # eval-1 is a fixed layout.
+    return jax.jit(env1.reset)(jax.random.PRNGKey(0)).pipeline_state.scene  # eval-1 is a fixed layout.
 
 
 def np_field(scene, goal, params) -> np.ndarray:

@@ -238,11 +238,15 @@ class NavEnv(Env):
         """AUTO-RESET (D3): new goal from here after arrival / time-out; respawn after a collision."""
         p, stepped = self.params, adv["stepped"]
         pose = stepped.pose
-        new_goal = sample_goal(adv["k_goal"], stepped.scene, pose[:2], p)
-        next_goal = stepped.replace(goal=new_goal, d0=jnp.linalg.norm(new_goal - pose[:2]), start=pose[:2],
-                                    t=jnp.zeros_like(stepped.t), collided=jnp.zeros((), bool))
+        next_goal = self._restart(stepped, sample_goal(adv["k_goal"], stepped.scene, pose[:2], p))
         respawn = self._respawn(adv["k_respawn"], stepped.scenario, stepped.coefs, scan=False, key=stepped.key)
         return self._with_path(jax.tree.map(lambda a, b: jnp.where(adv["collided"], a, b), respawn, next_goal))
+
+    @staticmethod
+    def _restart(es: EnvState, goal: jax.Array) -> EnvState:
+        """es with a new episode begun from its pose towards `goal` (2,) (before `_with_path`)."""
+        return es.replace(goal=goal, d0=jnp.linalg.norm(goal - es.pose[:2]), start=es.pose[:2],
+                          t=jnp.zeros_like(es.t), collided=jnp.zeros((), bool))
 
     def _with_path(self, es: EnvState) -> EnvState:
         """es with the path hint's field for its goal and d0 = the path length from its pose (path_hint only)."""
@@ -258,9 +262,7 @@ class NavEnv(Env):
 
     def with_goal(self, state: State, goal: jax.Array) -> State:
         """A single-copy state whose current episode is restarted from its pose towards `goal` (2,)."""
-        es = state.pipeline_state
-        es = self._with_path(es.replace(goal=goal, d0=jnp.linalg.norm(goal - es.pose[:2]), start=es.pose[:2],
-                                        t=jnp.zeros_like(es.t)))
+        es = self._with_path(self._restart(state.pipeline_state, goal))
         info = {**state.info, "d0": self._straight_d0(es), "start": es.start}
         return state.replace(pipeline_state=es, obs=self._observe(es), info=info)
 

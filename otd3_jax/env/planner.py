@@ -34,9 +34,22 @@ PATH_MARGIN = 0.05  # Clearance beyond the robot radius a path cell (and a free 
 _NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))  # (di_y, di_x).
 
 
+def _cell_size(bounds: jax.Array, grid: int) -> tuple[jax.Array, jax.Array]:
+    """Cell sizes hx, hy of a grid x grid grid over `bounds`."""
+    return (bounds[2] - bounds[0]) / grid, (bounds[3] - bounds[1]) / grid
+
+
+def _cell_of(point: jax.Array, bounds: jax.Array, grid: int) -> tuple[jax.Array, jax.Array]:
+    """Column and row (ix, iy) () int32 of the cell holding `point` (2,), clipped to the grid."""
+    hx, hy = _cell_size(bounds, grid)
+    ix = jnp.clip(jnp.floor((point[0] - bounds[0]) / hx).astype(jnp.int32), 0, grid - 1)
+    iy = jnp.clip(jnp.floor((point[1] - bounds[1]) / hy).astype(jnp.int32), 0, grid - 1)
+    return ix, iy
+
+
 def _cells(bounds: jax.Array, grid: int) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """Cell centres X, Y (G, G) (row = y index) and cell sizes hx, hy of a grid over `bounds`."""
-    hx, hy = (bounds[2] - bounds[0]) / grid, (bounds[3] - bounds[1]) / grid
+    hx, hy = _cell_size(bounds, grid)
     centres = jnp.arange(grid, dtype=jnp.float32) + 0.5
     X, Y = jnp.meshgrid(bounds[0] + centres * hx, bounds[1] + centres * hy, indexing="xy")
     return X, Y, hx, hy
@@ -64,8 +77,8 @@ def distance_field(scene: Scene, goal: jax.Array, params: EnvParams) -> jax.Arra
     X, Y, hx, hy = _cells(scene.bounds, G)
     free = free_cells(scene, params)
     d_goal = jnp.sqrt((X - goal[0]) ** 2 + (Y - goal[1]) ** 2)
-    gi = jnp.clip(jnp.floor((goal - scene.bounds[:2]) / jnp.stack([hx, hy])).astype(jnp.int32), 0, G - 1)
-    seed = free & ((d_goal <= params.goal_clearance) | jnp.zeros((G, G), bool).at[gi[1], gi[0]].set(True))
+    gx, gy = _cell_of(goal, scene.bounds, G)
+    seed = free & ((d_goal <= params.goal_clearance) | jnp.zeros((G, G), bool).at[gy, gx].set(True))
     steps = _steps(hx, hy)
 
     def relax(D):
@@ -104,11 +117,10 @@ def waypoint(field: jax.Array, scene: Scene, position: jax.Array, goal: jax.Arra
     """
     G, K = params.path_grid, params.path_lookahead
     b = scene.bounds
-    hx, hy = (b[2] - b[0]) / G, (b[3] - b[1]) / G
+    hx, hy = _cell_size(b, G)
     steps = _steps(hx, hy)
     flat = field.reshape(-1)
-    ix = jnp.clip(jnp.floor((position[0] - b[0]) / hx).astype(jnp.int32), 0, G - 1)
-    iy = jnp.clip(jnp.floor((position[1] - b[1]) / hy).astype(jnp.int32), 0, G - 1)
+    ix, iy = _cell_of(position, b, G)
 
     def descend(c, _):  # DESCENT: to the neighbour through which the path from here is shortest, if lower.
         ix, iy, here = c
