@@ -65,6 +65,10 @@ ABLATIONS = {
     # is seen to differ from the goal's bearing.
     "otd3-path": ["algo=otd3", "env.safety_fallback=evade", "env.path_hint=true", "her.strategy=none",
                   "scenario=train-crowded+train-rooms"],
+    # Not in the paper: the same, with networks that see only the robot-frame part of the
+    # observation (no world position, heading or goal x, y), so nothing ties a skill to a place.
+    "otd3-path-ego": ["algo=otd3", "env.safety_fallback=evade", "env.path_hint=true", "her.strategy=none",
+                      "scenario=train-crowded+train-rooms", "learner.egocentric=true"],
 }
 CONFIGS = {**MAIN, **ABLATIONS}
 LABELS = {"otd3": "O-TD3", "td3": "TD3", "dqn": "DQN"}

@@ -82,6 +82,11 @@ class ObsLayout:
     def size(self) -> int:
         return self.goal_block.stop
 
+    @property
+    def egocentric_size(self) -> int:
+        """Width of `egocentric(obs, layout)`: the observation less its 6 world-frame entries."""
+        return self.size - 6
+
 
 def goal_features(pose: jax.Array, goal: jax.Array) -> jax.Array:
     """The goal block (..., 5) for pose (..., 3) and goal (..., 2)."""
@@ -128,6 +133,21 @@ def observe(pose, twist, wheels, collided, ranges, goal, params: EnvParams, hist
         *([guide] if params.path_hint else []),
         goal_features(pose, goal),
     ]).astype(jnp.float32)
+
+
+def egocentric(obs: jax.Array, layout: ObsLayout) -> jax.Array:
+    """The robot-frame part of observations (..., D): (..., layout.egocentric_size).
+
+    Not in the paper (its eq. 19 observes the world position and heading): a network that sees only
+    this cannot tell where in the arena it is, so what it learns in one layout carries over to the
+    next. Kept, in order: the velocity rotated into the robot frame (2), omega, wheel speeds, the
+    collision flag, the lidar (and history), the path hint, goal distance, cos e, sin e. Dropped:
+    position, heading, goal x, y.
+    """
+    c, s = obs[..., 5:6], obs[..., 6:7]
+    vx, vy = obs[..., 2:3], obs[..., 3:4]
+    g = layout.goal_block.start
+    return jnp.concatenate([c * vx + s * vy, c * vy - s * vx, obs[..., 4:5], obs[..., 7:g], obs[..., g + 2:]], -1)
 
 
 def achieved_goal(obs: jax.Array) -> jax.Array:

@@ -61,6 +61,9 @@ class LearnerConfig:
     max_grad_norm: float = 10.0  # Global-norm gradient clipping.
     reward_scale: float = 0.01  # Rewards are multiplied by this before learning (returns of ±2500).
     updates_per_step: int = 2  # Gradient updates per vectorised env step.
+    # Not in the paper: the networks see only the robot-frame part of the observation (no world
+    # position, heading or goal x, y; `otd3_jax.env.observation.egocentric`). Needs our env.
+    egocentric: bool = False
     # Safety-filter transitions (D6) are learned as the collision they prevented: this reward and
     # terminal. Without it a filtered policy never sees a collision and learns to push against
     # obstacles (measured: 70% of actions overridden, 0% success). None = learn them as executed.

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import itertools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import flax.linen as nn
 import jax
@@ -24,25 +24,34 @@ class MLP(nn.Module):
         return nn.Dense(self.out, kernel_init=nn.initializers.uniform(3e-3))(x)
 
 
+View = Callable[[jax.Array], jax.Array] | None  # What a network sees of obs (..., D); None: all of it.
+
+
+def _seen(view: View, obs: jax.Array) -> jax.Array:
+    return obs if view is None else view(obs)
+
+
 class Actor(nn.Module):
     """mu(obs) in [-1, 1]^act_dim. obs (..., D) -> (..., A)."""
 
     hidden: Sequence[int]
     act_dim: int
+    view: View = None
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
-        return jnp.tanh(MLP(self.hidden, self.act_dim)(obs))
+        return jnp.tanh(MLP(self.hidden, self.act_dim)(_seen(self.view, obs)))
 
 
 class TwinCritic(nn.Module):
     """Two independent Q(obs, action). (..., D), (..., A) -> (q1 (...), q2 (...))."""
 
     hidden: Sequence[int]
+    view: View = None
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array]:
-        x = jnp.concatenate([obs, action], -1)
+        x = jnp.concatenate([_seen(self.view, obs), action], -1)
         q1 = MLP(self.hidden, 1, name="q1")(x)[..., 0]
         q2 = MLP(self.hidden, 1, name="q2")(x)[..., 0]
         return q1, q2
@@ -53,10 +62,11 @@ class QNetwork(nn.Module):
 
     hidden: Sequence[int]
     num_actions: int
+    view: View = None
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
-        return MLP(self.hidden, self.num_actions)(obs)
+        return MLP(self.hidden, self.num_actions)(_seen(self.view, obs))
 
 
 def twist_table(act_dim: int, levels: int) -> np.ndarray:

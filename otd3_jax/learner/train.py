@@ -16,6 +16,7 @@ hindsight relabelling additionally needs the env's goal functions (`achieved_goa
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -25,6 +26,7 @@ import optax
 from flax import struct
 
 from otd3_jax import env as E
+from otd3_jax.env import observation
 from otd3_jax.learner import buffer as B
 from otd3_jax.learner import losses as L
 from otd3_jax.learner.config import TrainConfig, env_kwargs, eval_scenario_of, scenario_names, validate
@@ -135,14 +137,17 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
 
     # NETWORKS AND OPTIMIZERS
     hidden = tuple(lc.hidden)
+    if lc.egocentric and not hasattr(env, "layout"):
+        raise ValueError("learner.egocentric=true needs our env (its observation layout)")
+    view = functools.partial(observation.egocentric, layout=env.layout) if lc.egocentric else None
     if is_dqn:
         table = jnp.asarray(twist_table(A, lc.dqn_levels))
-        qnet = QNetwork(hidden, table.shape[0])
+        qnet = QNetwork(hidden, table.shape[0], view)
         dqn_loss = L.make_dqn_loss(qnet, lc.discount)
         q_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.dqn_lr))
         store_dim = 1
     else:
-        actor, critic = Actor(hidden, A), TwinCritic(hidden)
+        actor, critic = Actor(hidden, A, view), TwinCritic(hidden, view)
         critic_loss, actor_loss = L.make_td3_losses(actor, critic, lc.discount, lc.policy_noise, lc.noise_clip)
         a_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.actor_lr))
         c_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.critic_lr))
