@@ -69,6 +69,10 @@ ABLATIONS = {
     # observation (no world position, heading or goal x, y), so nothing ties a skill to a place.
     "otd3-path-ego": ["algo=otd3", "env.safety_fallback=evade", "env.path_hint=true", "her.strategy=none",
                       "scenario=train-crowded+train-rooms", "learner.egocentric=true"],
+    # otd3-path with D4's near-obstacle threshold (0.22 m) instead of the reproduction's 0.4 m: the
+    # hint leads through 1.0-1.2 m gaps, where 0.4 m penalises every step of the way.
+    "otd3-path-near22": ["algo=otd3", "env.safety_fallback=evade", "env.path_hint=true", "her.strategy=none",
+                         "scenario=train-crowded+train-rooms", "env.reward.near_threshold=0.22"],
 }
 CONFIGS = {**MAIN, **ABLATIONS}
 LABELS = {"otd3": "O-TD3", "td3": "TD3", "dqn": "DQN"}

@@ -663,6 +663,35 @@ def test_observation_layout_and_relabel(env, start):
     np.testing.assert_allclose(observation.achieved_goal(jnp.asarray(obs)), es.pose[:2], atol=1e-5)
 
 
+@pytest.mark.parametrize("path_hint", [False, True])
+def test_egocentric_view_is_invariant_under_a_rigid_motion_of_the_world(path_hint):
+    """Rotating and translating pose, goal and velocity together (the lidar and the hint are robot
+    frame) changes the observation but not its egocentric view; the view's velocity is body frame."""
+    p = make("train-static", num_beams=36, obs_bins=12, lidar_history=1, path_hint=path_hint).params
+    lay = observation.ObsLayout.of(p)
+    rng = np.random.default_rng(0)
+    ranges = jnp.asarray(rng.uniform(0.3, 3.5, 36), jnp.float32)
+    history = jnp.asarray(rng.uniform(0.3, 3.5, (1, 12)), jnp.float32)
+    wheels = jnp.asarray([1.0, -2.0, 3.0])
+    guide = jnp.asarray([0.6, 0.8, 0.31]) if path_hint else None
+    pose, goal = jnp.asarray([1.0, 2.0, 0.3]), jnp.asarray([4.0, 1.0])
+    twist = jnp.asarray([0.3, -0.2, 0.7])
+    a, t = 1.1, jnp.asarray([2.5, -1.5])
+    R = jnp.asarray([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]], jnp.float32)
+    pose2 = jnp.concatenate([R @ pose[:2] + t, pose[2:] + a])
+    twist2 = jnp.concatenate([R @ twist[:2], twist[2:]])
+    obs = [observation.observe(q, w, wheels, jnp.asarray(False), ranges, g, p, history=history, guide=guide)
+           for q, w, g in ((pose, twist, goal), (pose2, twist2, R @ goal + t))]
+    views = [np.asarray(observation.egocentric(o, lay)) for o in obs]
+    assert views[0].shape == (lay.egocentric_size,) == (lay.size - 6,)
+    assert np.abs(np.asarray(obs[0]) - np.asarray(obs[1])).max() > 0.1
+    np.testing.assert_allclose(views[0], views[1], atol=1e-5)
+    c, s = np.cos(0.3), np.sin(0.3)
+    np.testing.assert_allclose(views[0][:2] * p.v_max, [c * 0.3 - s * 0.2, -s * 0.3 - c * 0.2], atol=1e-6)
+    np.testing.assert_allclose(views[0][2:], np.asarray(obs[0])[np.r_[4, 7:lay.goal_block.start,
+                                                                     lay.goal_block.start + 2:lay.size]], atol=0)
+
+
 def test_pure_functions_under_jit_vmap(env, start):
     p, c = env.params, env.coefs
     B = 16

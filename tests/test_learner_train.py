@@ -221,6 +221,24 @@ def test_trains_any_brax_env():
     assert after > before + 0.1, (before, after)
 
 
+def test_egocentric_networks_see_the_robot_frame_view():
+    tr, plain = T.make_trainer(tiny("learner.egocentric=true")), T.make_trainer(tiny())
+    ts = _filled(tr, 1)
+    lay = tr.env.layout
+    assert ts.params["actor"]["params"]["MLP_0"]["Dense_0"]["kernel"].shape[0] == lay.egocentric_size
+    assert ts.params["critic"]["params"]["q1"]["Dense_0"]["kernel"].shape[0] == lay.egocentric_size + 3
+    # Moving only the world-frame entries (position, goal x, y) leaves the action as it is; the
+    # plain networks see them.
+    obs = ts.env_state.obs
+    g = lay.goal_block.start
+    moved = obs.at[:, lay.position].add(0.1).at[:, g:g + 2].add(0.1)
+    np.testing.assert_allclose(tr.policy(ts.params, moved), tr.policy(ts.params, obs), atol=1e-6)
+    pp = jax.jit(plain.init)(jax.random.PRNGKey(0)).params
+    assert np.abs(np.asarray(plain.policy(pp, moved) - plain.policy(pp, obs))).max() > 0
+    with pytest.raises(ValueError, match="egocentric"):
+        T.make_trainer(tiny("algo=td3", "learner.egocentric=true"), env=PointEnv(), eval_env=PointEnv())
+
+
 def test_four_simulated_devices_train(tmp_path):
     code = textwrap.dedent(f"""
         import os

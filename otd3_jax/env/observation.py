@@ -144,10 +144,12 @@ def egocentric(obs: jax.Array, layout: ObsLayout) -> jax.Array:
     collision flag, the lidar (and history), the path hint, goal distance, cos e, sin e. Dropped:
     position, heading, goal x, y.
     """
-    c, s = obs[..., 5:6], obs[..., 6:7]
-    vx, vy = obs[..., 2:3], obs[..., 3:4]
-    g = layout.goal_block.start
-    return jnp.concatenate([c * vx + s * vy, c * vy - s * vx, obs[..., 4:5], obs[..., 7:g], obs[..., g + 2:]], -1)
+    h, v, g = layout.heading.start, layout.velocity.start, layout.goal_block.start
+    c, s = obs[..., h:h + 1], obs[..., h + 1:h + 2]
+    vx, vy = obs[..., v:v + 1], obs[..., v + 1:v + 2]
+    body = [c * vx + s * vy, c * vy - s * vx]  # R(-heading) @ (vx, vy).
+    om = layout.omega
+    return jnp.concatenate([*body, obs[..., om:om + 1], obs[..., layout.wheels.start:g], obs[..., g + 2:]], -1)
 
 
 def achieved_goal(obs: jax.Array) -> jax.Array:
