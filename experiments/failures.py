@@ -8,6 +8,10 @@ For every pedestrian collision it compares the robot's executed velocity towards
 pedestrian with that pedestrian's velocity towards the robot (closing speeds > 0.05 m/s count), and
 prints how many were robot-driven, pedestrian-driven or both. For eval-1 it also counts goals,
 collisions and time-outs by (start room, goal room), rooms split at its walls x = 2.7 and x = 5.3.
+Every time-out is also checked for a stall: a robot that moved less than `stall_extent` m (the
+diagonal of the box around its positions) over its last `stall_window` actions stood still; the
+lidar clearance (nearest range minus the robot radius) at the time-out is printed for stalls.
+`policy_seed` picks the trained seed of a multi-seed run.
 """
 
 from __future__ import annotations
@@ -29,6 +33,14 @@ class FailConfig:
     copies: int = 64
     steps: int = 1000
     seed: int = 0
+    policy_seed: int = 0
+    stall_window: int = 120
+    stall_extent: float = 0.3
+
+
+def extent(track: np.ndarray) -> float:
+    """Diagonal (m) of the axis-aligned box around positions `track` (T, 2)."""
+    return float(np.linalg.norm(track.max(0) - track.min(0)))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -39,21 +51,25 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         cfg = merge_overrides(FailConfig, argv, what="argument")
-        if cfg.copies < 1 or cfg.steps < 1:
-            raise ValueError(f"copies={cfg.copies} and steps={cfg.steps} must both be >= 1")
+        if cfg.copies < 1 or cfg.steps < 1 or cfg.stall_window < 1:
+            raise ValueError(f"copies={cfg.copies}, steps={cfg.steps} and stall_window={cfg.stall_window} "
+                             "must all be >= 1")
         from otd3_jax.learner.run import load_policy
 
         params, tcfg, policy = load_policy(cfg.run_dir)
+        if not 0 <= cfg.policy_seed < tcfg.num_seeds:
+            raise ValueError(f"policy_seed={cfg.policy_seed} is invalid: must be in [0, {tcfg.num_seeds - 1}]")
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     import jax
+    import jax.numpy as jnp
 
     from otd3_jax import env as E
     from otd3_jax.learner.config import env_kwargs
 
     if tcfg.num_seeds > 1:
-        params = jax.tree.map(lambda x: x[0], params)
+        params = jax.tree.map(lambda x: x[cfg.policy_seed], params)
     env = E.make(cfg.scenario, **env_kwargs(tcfg))
     vmax = env.params.v_max
 
@@ -64,14 +80,22 @@ def main(argv: list[str] | None = None) -> int:
         return nst, dict(pos=es.pose[:, :2], peds=es.peds.pos, pv=es.peds.vel, mask=es.peds.mask,
                          rv=nst.info["last_obs"][:, env.layout.velocity] * vmax, start=st.info["start"],
                          goal=es.goal, ped=nst.metrics["ped_collisions"], static=nst.metrics["static_collisions"],
-                         timeout=nst.metrics["timeouts"], goals=nst.metrics["goals"])
+                         timeout=nst.metrics["timeouts"], goals=nst.metrics["goals"],
+                         clearance=jnp.min(es.lidar, axis=-1) - env.params.robot_radius)
 
     st = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.copies))
     who = dict(robot=0, pedestrian=0, both=0)
     rooms: dict[tuple[int, int], dict[str, int]] = {}
+    track: list[np.ndarray] = []  # The last stall_window positions, (copies, 2) each.
+    timeouts, stalls = 0, []
     for _ in range(cfg.steps):
         st, m = step(st)
         m = jax.device_get(m)
+        track = (track + [m["pos"]])[-cfg.stall_window:]
+        for i in np.nonzero(m["timeout"] > 0)[0]:
+            timeouts += 1
+            if extent(np.stack(track)[:, i]) < cfg.stall_extent:
+                stalls.append(float(m["clearance"][i]))
         for i in np.nonzero(m["ped"] > 0)[0]:
             d = m["peds"][i] - m["pos"][i]
             dist = np.where(m["mask"][i], np.linalg.norm(d, axis=-1), np.inf)
@@ -86,6 +110,10 @@ def main(argv: list[str] | None = None) -> int:
     n = sum(who.values())
     print(f"{cfg.scenario}: {cfg.copies} copies x {cfg.steps} actions; pedestrian collisions {n}: "
           + ", ".join(f"{k}-driven {v} ({100 * v / max(n, 1):.0f}%)" for k, v in who.items()))
+    print(f"time-outs {timeouts}: stalled (moved < {cfg.stall_extent} m in the last {cfg.stall_window} actions) "
+          f"{len(stalls)} ({100 * len(stalls) / max(timeouts, 1):.0f}%)"
+          + (f", their lidar clearance m: median {np.median(stalls):.2f}, 10-90 % "
+             f"{np.percentile(stalls, 10):.2f}-{np.percentile(stalls, 90):.2f}" if stalls else ""))
     if cfg.scenario == "eval-1":
         print("start room -> goal room: goals / collisions / time-outs, success %")
         for r in sorted(rooms):

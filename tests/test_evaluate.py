@@ -161,3 +161,16 @@ def test_evaluate_command_env_options_are_checked_before_compiling(tmp_path):
         with pytest.raises(ValueError, match=r"env option.*bogus"):
             evaluate_policy(root, ["eval-3"], targets=2, copies=2, env_overrides=("env.bogus=1",), log=lambda *_: None)
     assert compiles.count == 0
+
+
+def test_failures_extent_and_stall_report(capsys):
+    from experiments import failures
+
+    run = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrained", "otd3-path")
+    track = np.array([[1.0, 1.0], [1.1, 0.9], [1.05, 1.2]])
+    assert failures.extent(track) == pytest.approx(np.hypot(0.1, 0.3))
+    assert failures.main([f"run_dir={run}", "scenario=eval-1", "copies=2", "steps=3", "policy_seed=3"]) == 2
+    assert "policy_seed=3" in capsys.readouterr().err
+    assert failures.main([f"run_dir={run}", "scenario=eval-1", "copies=2", "steps=3"]) == 0
+    out = capsys.readouterr().out
+    assert "time-outs 0: stalled" in out and "start room -> goal room" in out
