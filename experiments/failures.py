@@ -92,9 +92,11 @@ def main(argv: list[str] | None = None) -> int:
         st, m = step(st)
         m = jax.device_get(m)
         track = (track + [m["pos"]])[-cfg.stall_window:]
-        for i in np.nonzero(m["timeout"] > 0)[0]:
+        ended = np.nonzero(m["timeout"] > 0)[0]
+        window = np.stack(track) if len(ended) else None
+        for i in ended:
             timeouts += 1
-            if extent(np.stack(track)[:, i]) < cfg.stall_extent:
+            if extent(window[:, i]) < cfg.stall_extent:
                 stalls.append(float(m["clearance"][i]))
         for i in np.nonzero(m["ped"] > 0)[0]:
             d = m["peds"][i] - m["pos"][i]

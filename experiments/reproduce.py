@@ -51,6 +51,8 @@ MAIN = {
     "td3": ["algo=td3"],
     "dqn": ["algo=dqn"],
 }
+_EVADE = ["algo=otd3", "env.safety_fallback=evade"]
+_PATH = [*_EVADE, "env.path_hint=true", "her.strategy=none", "scenario=train-crowded+train-rooms"]
 ABLATIONS = {
     "otd3-no-her": ["algo=otd3", "her.strategy=none"],
     "otd3-no-filter": ["algo=otd3", "env.safety_filter=false"],
@@ -59,20 +61,17 @@ ABLATIONS = {
     "otd3-her-future": ["algo=otd3", "her.strategy=future", "her.k=4"],
     "otd3-paper-reward": ["algo=otd3", "env.reward.near_threshold=0.22"],
     # Not the paper's filter (D6 holds the pose): steps away from pedestrians instead.
-    "otd3-evade": ["algo=otd3", "env.safety_fallback=evade"],
+    "otd3-evade": _EVADE,
     # Not in the paper: the path hint (`otd3_jax.env.planner`) on top of the evasive filter; HER
     # cannot relabel it, and rooms join the crowded layout in the second stage so that the hint
     # is seen to differ from the goal's bearing.
-    "otd3-path": ["algo=otd3", "env.safety_fallback=evade", "env.path_hint=true", "her.strategy=none",
-                  "scenario=train-crowded+train-rooms"],
+    "otd3-path": _PATH,
     # Not in the paper: the same, with networks that see only the robot-frame part of the
     # observation (no world position, heading or goal x, y), so nothing ties a skill to a place.
-    "otd3-path-ego": ["algo=otd3", "env.safety_fallback=evade", "env.path_hint=true", "her.strategy=none",
-                      "scenario=train-crowded+train-rooms", "learner.egocentric=true"],
+    "otd3-path-ego": [*_PATH, "learner.egocentric=true"],
     # otd3-path with D4's near-obstacle threshold (0.22 m) instead of the reproduction's 0.4 m: the
     # hint leads through 1.0-1.2 m gaps, where 0.4 m penalises every step of the way.
-    "otd3-path-near22": ["algo=otd3", "env.safety_fallback=evade", "env.path_hint=true", "her.strategy=none",
-                         "scenario=train-crowded+train-rooms", "env.reward.near_threshold=0.22"],
+    "otd3-path-near22": [*_PATH, "env.reward.near_threshold=0.22"],
 }
 CONFIGS = {**MAIN, **ABLATIONS}
 LABELS = {"otd3": "O-TD3", "td3": "TD3", "dqn": "DQN"}
