@@ -72,6 +72,9 @@ ABLATIONS = {
     # otd3-path with D4's near-obstacle threshold (0.22 m) instead of the reproduction's 0.4 m: the
     # hint leads through 1.0-1.2 m gaps, where 0.4 m penalises every step of the way.
     "otd3-path-near22": [*_PATH, "env.reward.near_threshold=0.22"],
+    # otd3-path with a route that keeps 0.4 m clearance where it can (the near-obstacle band): through
+    # the middle of gaps, not grazing their corners, where the shortest-path hint made policies stall.
+    "otd3-path-mid": [*_PATH, "env.path_clearance=0.4"],
 }
 CONFIGS = {**MAIN, **ABLATIONS}
 LABELS = {"otd3": "O-TD3", "td3": "TD3", "dqn": "DQN"}

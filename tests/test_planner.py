@@ -27,8 +27,18 @@ def scene1(env1):
     return jax.jit(env1.reset)(jax.random.PRNGKey(0)).pipeline_state.scene  # eval-1 is a fixed layout.
 
 
+def np_cost(clear: np.ndarray, params) -> np.ndarray:
+    """`planner.cell_cost` written out: 1 + 2 (want - clear) / (want - need), clipped to [1, 3]."""
+    need = params.robot_radius + planner.PATH_MARGIN
+    want = params.robot_radius + params.path_clearance
+    if want <= need:
+        return np.ones_like(clear)
+    return 1.0 + planner.PATH_CLEARANCE_COST * np.clip((want - clear) / (want - need), 0.0, 1.0)
+
+
 def np_field(scene, goal, params) -> np.ndarray:
-    """8-neighbour Dijkstra in float64 over the same free cells, seeded like `distance_field`."""
+    """8-neighbour Dijkstra in float64 over the same free cells, seeded like `distance_field`; a move
+    into a cell costs its length times that cell's `np_cost`."""
     G = params.path_grid
     b = np.asarray(scene.bounds, np.float64)
     h = (b[2:] - b[:2]) / G
@@ -38,6 +48,7 @@ def np_field(scene, goal, params) -> np.ndarray:
     clear = np_static_clearance(pts, scene.segments, scene.segment_mask, scene.circles, scene.circle_mask,
                                 scene.boxes, scene.box_mask).reshape(G, G)
     free = clear >= params.robot_radius + planner.PATH_MARGIN
+    cost = np_cost(clear, params)
     d_goal = np.hypot(X - goal[0], Y - goal[1])
     gi = np.clip(np.floor((np.asarray(goal) - b[:2]) / h).astype(int), 0, G - 1)
     seed = free & (d_goal <= params.goal_clearance)
@@ -53,17 +64,24 @@ def np_field(scene, goal, params) -> np.ndarray:
             for dj in (-1, 0, 1):
                 ni, nj = i + di, j + dj
                 if (di or dj) and 0 <= ni < G and 0 <= nj < G and free[ni, nj]:
-                    nd = d + np.hypot(di * h[1], dj * h[0])
+                    nd = d + np.hypot(di * h[1], dj * h[0]) * cost[ni, nj]
                     if nd < D[ni, nj]:
                         D[ni, nj] = nd
                         heapq.heappush(heap, (nd, ni, nj))
     return D
 
 
-@pytest.mark.parametrize("goal", [(1.0, 1.0), (7.2, 6.9), (4.0, 4.0)])
-def test_distance_field_equals_dijkstra(env1, scene1, goal):
-    got = np.asarray(jax.jit(planner.distance_field, static_argnums=2)(scene1, jnp.asarray(goal), env1.params))
-    ref = np_field(scene1, goal, env1.params)
+@pytest.fixture(scope="module")
+def env_mid():
+    return make("eval-1", path_hint=True, safety_filter=True, path_clearance=0.4)
+
+
+@pytest.mark.parametrize("goal,clearance", [((1.0, 1.0), 0.0), ((7.2, 6.9), 0.0), ((4.0, 4.0), 0.0),
+                                            ((1.0, 1.0), 0.4), ((7.2, 6.9), 0.4)])
+def test_distance_field_equals_dijkstra(env1, env_mid, scene1, goal, clearance):
+    params = env_mid.params if clearance else env1.params
+    got = np.asarray(jax.jit(planner.distance_field, static_argnums=2)(scene1, jnp.asarray(goal), params))
+    ref = np_field(scene1, goal, params)
     reach = np.isfinite(ref)
     assert reach.sum() > 500  # eval-1's three rooms are joined: most cells are reachable.
     np.testing.assert_allclose(got[reach], ref[reach], rtol=1e-5, atol=1e-4)
@@ -84,6 +102,65 @@ def test_distance_field_open_arena_is_near_euclidean():
     assert ok.sum() == (G - 2) ** 2  # Only the ring of cells within 0.25 m of the walls is occupied.
     # An 8-neighbour path is at most 1/cos(22.5 deg) = 1.0824 times the straight line.
     assert np.all(D[ok] >= e[ok] - 1e-4) and np.all(D[ok] <= 1.0824 * e[ok] + 1e-4)
+
+
+def test_cell_cost_analytic(env_mid):
+    p = env_mid.params  # need = 0.25 m, want = 0.6 m of centre clearance.
+    clear = jnp.asarray([0.25, 0.425, 0.6, 2.0])
+    np.testing.assert_allclose(planner.cell_cost(clear, p), [3.0, 2.0, 1.0, 1.0], rtol=1e-6)
+    np.testing.assert_array_equal(planner.cell_cost(clear, make("eval-1", path_hint=True).params), 1.0)
+    # Up to PATH_MARGIN the route is the shortest path.
+    np.testing.assert_array_equal(planner.cell_cost(clear, make("eval-1", path_clearance=0.05).params), 1.0)
+
+
+def _descent(field: np.ndarray, start: tuple[int, int], h: float = 0.25) -> list[tuple[int, int]]:
+    """Cells (row, col) of the steepest descent from `start` to the field's minimum (NumPy)."""
+    path, (i, j) = [start], start
+    while True:
+        nb = [(field[i + a, j + b] + h * np.hypot(a, b), (i + a, j + b)) for a in (-1, 0, 1) for b in (-1, 0, 1)
+              if (a or b) and 0 <= i + a < field.shape[0] and 0 <= j + b < field.shape[1]]
+        best, cell = min(nb)
+        if field[cell] >= field[i, j]:
+            return path
+        path.append(cell)
+        i, j = cell
+
+
+def test_route_through_the_middle_of_a_doorway(env1, env_mid, scene1):
+    """eval-1's doorway at x = 2.7, y in [3.0, 4.2]: the shortest route from the middle room to (1, 1)
+    crosses at the cell next to the doorway's lower post; with path_clearance = 0.4, mid-doorway."""
+    goal = jnp.asarray([1.0, 1.0])
+    crossing = {}
+    for name, env in (("short", env1), ("mid", env_mid)):
+        field = np.asarray(planner.distance_field(scene1, goal, env.params))
+        path = _descent(field, (int(4.4 / 0.25), int(4.2 / 0.25)))  # From (4.2, 4.4) in the middle room.
+        assert field[path[-1]] < field[path[0]] and len(path) > 8
+        rows = [i for i, j in path if j == 10]  # The column x in [2.5, 2.75] holds the wall's line.
+        crossing[name] = 0.25 * (np.mean(rows) + 0.5)
+    assert crossing["short"] == pytest.approx(3.375)  # Centre clearance 0.375 m: 0.175 m beyond the radius.
+    assert crossing["mid"] == pytest.approx(3.625)  # 0.575 m from both posts.
+
+
+def test_free_line_keeps_its_ends_clearance(env1, env_mid, scene1):
+    """From (4.0, 4.4) the straight line to (1.0, 3.0) passes the doorway's upper post (2.7, 4.2) at ~0.37 m:
+    free for the shortest-path hint (>= 0.25 m), not with path_clearance = 0.4, whose aim is then a cell
+    of the route, seen along a line at least as clear as its ends."""
+    pos, goal = jnp.asarray([4.0, 4.4]), jnp.asarray([1.0, 3.0])
+    line = np.asarray(pos)[None] + np.linspace(0, 1, 200)[:, None] * (np.asarray(goal - pos))[None]
+    clear = np_static_clearance(line, scene1.segments, scene1.segment_mask, scene1.circles, scene1.circle_mask)
+    assert 0.25 < clear.min() < 0.4
+    aim, length = planner.waypoint(planner.distance_field(scene1, goal, env1.params), scene1, pos, goal, env1.params)
+    np.testing.assert_allclose(aim, goal)
+    field = planner.distance_field(scene1, goal, env_mid.params)
+    aim, length = planner.waypoint(field, scene1, pos, goal, env_mid.params)
+    aim = np.asarray(aim)
+    assert not np.allclose(aim, goal) and aim[0] > 2.7  # A route cell on this side of the wall.
+    seg = np.asarray(pos)[None] + np.linspace(0, 1, 200)[:, None] * (aim - np.asarray(pos))[None]
+    c = np_static_clearance(seg, scene1.segments, scene1.segment_mask, scene1.circles, scene1.circle_mask)
+    ends = np_static_clearance(np.stack([np.asarray(pos), aim]), scene1.segments, scene1.segment_mask,
+                               scene1.circles, scene1.circle_mask)
+    assert c.min() >= min(ends.min(), 0.6) - 0.02  # Sampled check: a little slack between samples.
+    assert float(length) > np.linalg.norm(np.asarray(goal - pos))
 
 
 def test_waypoint_open_line_is_the_goal(env1, scene1):
@@ -192,7 +269,27 @@ def test_path_hint_rules_out_her():
         env.relabel(jnp.zeros(env.observation_size), jnp.zeros(2))
 
 
-@pytest.mark.parametrize("kw", [dict(path_grid=2), dict(path_lookahead=0)])
+@pytest.mark.parametrize("kw", [dict(path_grid=2), dict(path_lookahead=0), dict(path_clearance=-0.1),
+                                dict(path_clearance=2.5)])
 def test_bad_path_options(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
         make("eval-1", path_hint=True, **kw)
+
+
+def test_hint_following_policy_reaches_the_goals_of_eval_1(env_mid):
+    """A policy that only drives at the hint's bearing (full speed, no rotation; no pedestrians) reaches
+    eval-1's goals with path_clearance = 0.4: the route and its free lines keep the robot clear of the
+    geometry the safety filter guards. (Measured with 16 x 50 targets: 99.9 %; with the shortest-path
+    hint, 66 %: the rest time out where the filter refuses a step that grazes a doorway post.)"""
+    from otd3_jax.evaluate import make_protocol, summarize
+
+    g = env_mid.layout.guide.start
+
+    def follow(params, obs):
+        return jnp.stack([obs[..., g], obs[..., g + 1], jnp.zeros_like(obs[..., g])], -1)
+
+    scenario = env_mid.scenario.replace(num_peds=jnp.zeros_like(env_mid.scenario.num_peds))
+    a = make_protocol(env_mid, follow, targets=12, copies=4)(None, jax.random.PRNGKey(0), scenario)
+    s = summarize(jax.device_get(a), env_mid.params.dt)
+    assert s["success_rate"][0] >= 0.95, s
+    assert s["static_collision_rate"][0] == 0.0

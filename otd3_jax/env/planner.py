@@ -5,18 +5,24 @@ Why: a reactive policy that only knows the straight-line bearing of its goal sta
 (eval-1's failures were time-outs behind the walls between rooms). With the hint it is also shown,
 and rewarded along (D4's bearing, progress and speed terms), the direction of a free path.
 
-- `distance_field(scene, goal, params)`: (G, G) path lengths (m) to the goal from the centre of each
+- `distance_field(scene, goal, params)`: (G, G) path costs (m) to the goal from the centre of each
   cell of a G x G grid over the arena (G = `path_grid`), through cells whose centre has at least
   robot_radius + PATH_MARGIN clearance to static geometry (8-neighbour wavefront; pedestrians are
-  ignored: they move). Occupied or unreachable cells hold FAR. Computed once per goal.
-- `waypoint(field, scene, position, goal, params)`: the point to head for and the path length left.
+  ignored: they move). Occupied or unreachable cells hold FAR. Computed once per goal. A move out of
+  a cell costs its length times `cell_cost` of that cell: 1 everywhere with path_clearance = 0 (the
+  field is then the path length), up to 1 + PATH_CLEARANCE_COST next to geometry otherwise.
+- `waypoint(field, scene, position, goal, params)`: the point to head for and the path cost left.
   It is the goal itself when the straight line to it is free, else the farthest of the next
   `path_lookahead` cells of the steepest-descent path from the robot's cell that the robot sees
   along a free straight line (so the bearing is not quantised to the grid's 8 directions).
 
 "Free straight line": points sampled along it at most 2 * robot_radius apart all have clearance
->= robot_radius + PATH_MARGIN, so no wall crosses it (a wall crossing the line passes within
-robot_radius of a sample).
+>= need, so no wall crosses it (a wall crossing the line passes within robot_radius of a sample).
+need = robot_radius + PATH_MARGIN; with path_clearance > PATH_MARGIN, need = the smaller of the
+clearances of the line's two ends, clipped to [robot_radius + PATH_MARGIN, robot_radius +
+path_clearance]: a line may not pass nearer geometry than where the robot is and where it heads
+(measured, session 5: the deterministic policy stalled where the shortest-path line grazed a doorway's
+corner at 0.09-0.22 m, facing D4's near-obstacle penalty).
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from otd3_jax.env.scene import FAR, pick_best, static_clearance_xy
 from otd3_jax.env.types import EnvParams, Scene
 
 PATH_MARGIN = 0.05  # Clearance beyond the robot radius a path cell (and a free line) needs.
+PATH_CLEARANCE_COST = 2.0  # Extra cost per metre of a move out of a cell touching geometry (path_clearance > 0).
 _NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))  # (di_y, di_x).
 
 
@@ -66,8 +73,32 @@ def free_cells(scene: Scene, params: EnvParams) -> jax.Array:
     return static_clearance_xy(scene, X, Y) >= params.robot_radius + PATH_MARGIN
 
 
+def _clearance_band(params: EnvParams) -> tuple[float, float]:
+    """(need, want): the centre clearance a path cell needs, and the one the route prefers (>= need)."""
+    need = params.robot_radius + PATH_MARGIN
+    return need, max(need, params.robot_radius + params.path_clearance)
+
+
+def cell_cost(clear: jax.Array, params: EnvParams) -> jax.Array:
+    """Cost per metre of a move out of a cell whose centre has clearance `clear` (any shape, m).
+
+    1 at or beyond the wanted clearance, rising linearly to 1 + PATH_CLEARANCE_COST at the needed one;
+    all ones when path_clearance <= PATH_MARGIN (the shortest path).
+    """
+    need, want = _clearance_band(params)
+    if want <= need:
+        return jnp.ones_like(clear)
+    return 1.0 + PATH_CLEARANCE_COST * jnp.clip((want - clear) / (want - need), 0.0, 1.0)
+
+
+def _line_need(params: EnvParams, clear_start: jax.Array, clear_end: jax.Array) -> jax.Array:
+    """The clearance a free line must keep (module docstring), broadcast over its ends."""
+    need, want = _clearance_band(params)
+    return jnp.clip(jnp.minimum(clear_start, clear_end), need, want)
+
+
 def distance_field(scene: Scene, goal: jax.Array, params: EnvParams) -> jax.Array:
-    """Path length (m) from each cell centre to `goal` (2,) through free cells. (G, G), FAR where none.
+    """Path cost (m) from each cell centre to `goal` (2,) through free cells. (G, G), FAR where none.
 
     Seeds: free cells within goal_clearance of the goal (no geometry lies that close to a goal, so
     their straight distance is their path length) and the cell holding the goal; then an
@@ -75,7 +106,9 @@ def distance_field(scene: Scene, goal: jax.Array, params: EnvParams) -> jax.Arra
     """
     G = params.path_grid
     X, Y, hx, hy = _cells(scene.bounds, G)
-    free = free_cells(scene, params)
+    clear = static_clearance_xy(scene, X, Y)
+    free = clear >= params.robot_radius + PATH_MARGIN
+    cost = cell_cost(clear, params)
     d_goal = jnp.sqrt((X - goal[0]) ** 2 + (Y - goal[1]) ** 2)
     gx, gy = _cell_of(goal, scene.bounds, G)
     seed = free & ((d_goal <= params.goal_clearance) | jnp.zeros((G, G), bool).at[gy, gx].set(True))
@@ -85,7 +118,7 @@ def distance_field(scene: Scene, goal: jax.Array, params: EnvParams) -> jax.Arra
         P = jnp.pad(D, 1, constant_values=FAR)
         best = D
         for (dy, dx), w in zip(_NEIGHBOURS, steps):
-            best = jnp.minimum(best, P[1 + dy: 1 + dy + G, 1 + dx: 1 + dx + G] + w)
+            best = jnp.minimum(best, P[1 + dy: 1 + dy + G, 1 + dx: 1 + dx + G] + w * cost)
         return jnp.where(free, best, FAR)
 
     def body(c):
@@ -98,9 +131,9 @@ def distance_field(scene: Scene, goal: jax.Array, params: EnvParams) -> jax.Arra
 
 
 def _line_free(scene: Scene, start: jax.Array, ends_x: jax.Array, ends_y: jax.Array, samples: int,
-               need: float) -> jax.Array:
+               need: jax.Array) -> jax.Array:
     """For lines start (2,) -> ends (T,): do `samples` points along each (excluding start) all have
-    clearance >= need? (T,) bool."""
+    clearance >= need (() or (T,))? (T,) bool."""
     f = jnp.asarray((np.arange(samples) + 1.0) / samples, jnp.float32)[:, None]  # (S, 1)
     px = start[0] + f * (ends_x[None] - start[0])
     py = start[1] + f * (ends_y[None] - start[1])
@@ -109,7 +142,7 @@ def _line_free(scene: Scene, start: jax.Array, ends_x: jax.Array, ends_y: jax.Ar
 
 def waypoint(field: jax.Array, scene: Scene, position: jax.Array, goal: jax.Array, params: EnvParams
              ) -> tuple[jax.Array, jax.Array]:
-    """(aim (2,), path length left ()) for a robot at `position` (2,) heading for `goal` (2,).
+    """(aim (2,), path cost left ()) for a robot at `position` (2,) heading for `goal` (2,).
 
     aim = the goal when the straight line to it is free (then the length is the straight one), else
     the farthest free-line-visible cell centre c among the next `path_lookahead` cells of the
@@ -140,13 +173,18 @@ def waypoint(field: jax.Array, scene: Scene, position: jax.Array, goal: jax.Arra
     # arithmetic inside every consumer, 8^K times (measured: a jitted reset never finished).
     _, (cx, cy, cd) = jax.lax.scan(descend, (ix, iy, flat[iy * G + ix]), None, length=K)
     cx, cy, cd = cx[::-1], cy[::-1], cd[::-1]  # Farthest first.
-    need = params.robot_radius + PATH_MARGIN
+    if params.path_clearance > PATH_MARGIN:  # Lines keep their ends' clearance (module docstring).
+        ends = static_clearance_xy(scene, jnp.concatenate([position[:1], goal[:1], cx]),
+                                   jnp.concatenate([position[1:], goal[1:], cy]), fence=False)
+        need_goal, need_c = _line_need(params, ends[0], ends[1]), _line_need(params, ends[0], ends[2:])
+    else:
+        need_goal = need_c = jnp.float32(params.robot_radius + PATH_MARGIN)
     # VISIBILITY: sample spacing <= 2 robot radii (module docstring) for goals up to 1.5 goal_max_dist
     # away, and for the chain (<= K cell diagonals long, 2K samples) with cells up to 0.57 m (G = 32
     # covers an 18 m arena).
     goal_free = _line_free(scene, position, goal[None, 0], goal[None, 1],
-                           max(2, math.ceil(1.5 * params.goal_max_dist / (2 * params.robot_radius))), need)[0]
-    seen = _line_free(scene, position, cx, cy, 2 * K, need)
+                           max(2, math.ceil(1.5 * params.goal_max_dist / (2 * params.robot_radius))), need_goal)[0]
+    seen = _line_free(scene, position, cx, cy, 2 * K, need_c)
     seen = seen.at[-1].set(True)  # The nearest cell is the fallback.
     ax, ay, ad = pick_best(seen, cx, cy, cd)
     aim_c = jnp.stack([ax, ay])

@@ -62,6 +62,10 @@ class EnvParams:
     path_hint: bool = False
     path_grid: int = 32
     path_lookahead: int = 8
+    # Wanted clearance (m, beyond the robot radius) of the hint's route; 0 = the shortest path. Above
+    # PATH_MARGIN, cells nearer geometry cost more and a line must keep the clearance its ends have (up
+    # to this), so the route runs through the middle of gaps instead of grazing corners (`planner`).
+    path_clearance: float = 0.0
     # Pedestrians (D9).
     ped_model: str = "random_walk"
     ped_radius: float = 0.25
@@ -106,6 +110,7 @@ class EnvParams:
             ("spawn_tries", self.spawn_tries >= 1, ">= 1"),
             ("path_grid", 4 <= self.path_grid <= 256, "in [4, 256]"),
             ("path_lookahead", 1 <= self.path_lookahead <= 32, "in [1, 32]"),
+            ("path_clearance", 0 <= self.path_clearance <= 2, "in [0, 2] m"),
         ]
         for name, ok, allowed in checks:
             if not ok:

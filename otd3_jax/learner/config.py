@@ -40,6 +40,8 @@ class EnvConfig:
     # over a path_grid^2 grid of the static map, `otd3_jax.env.planner`). Needs her.strategy=none.
     path_hint: bool = False
     path_grid: int = 32
+    # Wanted clearance (m) of the hint's route: 0 = shortest path; e.g. 0.4 = through the middle of gaps.
+    path_clearance: float = 0.0
     # Reward coefficients (D4) to change, by `RewardCoefs` field name: env.reward.near_threshold=0.4.
     reward: dict[str, float] = field(default_factory=dict)
 
