@@ -7,6 +7,8 @@
 Keys: run_dir (a run directory or a policy folder, e.g. `pretrained/otd3`), scenario (eval-1 | eval-2 |
 eval-3 | all | any preset | a YAML path), targets (consecutive targets per copy, 100), copies (16),
 seed (evaluation seed, 0), out_dir (default <run_dir>/eval), gif (true: also a GIF per scenario),
+policy (trained, or hint: instead of the trained policy, drive at the path hint's waypoint under the
+run's env options, which need env.path_hint; the planner alone, without learning),
 and env.<option>=<value> to evaluate under other env options than the policy trained with (e.g.
 env.safety_fallback=evade, env.lidar_noise_std=0.02; the observation layout must stay the same, so
 num_beams, obs_bins, lidar_history, action_mode, path_hint and path_grid are refused).
@@ -25,6 +27,7 @@ from dataclasses import dataclass
 from experiments import command_args
 
 EVAL_SCENARIOS = ("eval-1", "eval-2", "eval-3")
+POLICIES = ("trained", "hint")
 
 
 @dataclass
@@ -36,6 +39,7 @@ class EvalConfig:
     seed: int = 0
     out_dir: str = ""
     gif: bool = False
+    policy: str = "trained"  # trained | hint (`otd3_jax.evaluate.hint_follower`).
     env: tuple[str, ...] = ()  # env.<option>=<value> pairs, applied to the policy's training config.
 
 
@@ -54,6 +58,10 @@ def parse(argv: list[str]) -> EvalConfig:
         raise ValueError(f"targets={cfg.targets} is invalid: must be >= 1")
     if cfg.copies < 1:
         raise ValueError(f"copies={cfg.copies} is invalid: must be >= 1")
+    if cfg.policy not in POLICIES:
+        raise ValueError(f"policy={cfg.policy!r} is invalid: must be one of {POLICIES}")
+    if cfg.gif and cfg.policy != "trained":
+        raise ValueError("gif=true renders the trained policy; drop it with policy=hint")
     if cfg.gif and cfg.env:
         raise ValueError(f"gif=true renders with the trained env options; drop it or the env options {list(cfg.env)}")
     return cfg
@@ -70,10 +78,11 @@ def scenarios_of(name: str) -> list[str]:
 
 
 def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies: int = 16, seed: int = 0,
-                    log=print, env_overrides: tuple[str, ...] = ()) -> dict:
+                    log=print, env_overrides: tuple[str, ...] = (), scripted: bool = False) -> dict:
     """Run the protocol for the policy at `path` on each scenario.
 
     `env_overrides`: `env.<option>=<value>` pairs changing the env options the policy trained with.
+    `scripted`: run `hint_follower` under those env options instead of the trained policy (one unit).
 
     Returns {scenario: Attempts} with fields (copies, targets), or (seeds, copies, targets) for a
     multi-seed run, plus "_config" (the run's TrainConfig) and "_env" (the env used).
@@ -81,7 +90,7 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
     import jax
 
     from otd3_jax import env as E
-    from otd3_jax.evaluate import make_protocol
+    from otd3_jax.evaluate import hint_follower, make_protocol
     from otd3_jax.learner.config import env_kwargs, merge_overrides, validate
     from otd3_jax.learner.run import enable_compilation_cache, load_policy, policy_config
 
@@ -91,12 +100,16 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
         cfg = validate(merge_overrides(cfg, list(env_overrides), what="env option"))
         before = env_kwargs(trained_cfg)
         changed = {k for k, v in env_kwargs(cfg).items() if before[k] != v}
-        if changed & {"num_beams", "obs_bins", "lidar_history", "action_mode", "path_hint", "path_grid"}:
+        if not scripted and changed & {"num_beams", "obs_bins", "lidar_history", "action_mode", "path_hint",
+                                       "path_grid"}:
             raise ValueError(f"{sorted(changed)}: these change the observation or action the policy was trained on")
     env = E.make(scenarios[0], share_with=tuple(scenarios), **env_kwargs(cfg))
-    params, _, policy = load_policy(path)
+    if scripted:
+        params, policy = None, hint_follower(env)
+    else:
+        params, _, policy = load_policy(path)
     protocol = make_protocol(env, policy, targets=targets, copies=copies)
-    if cfg.num_seeds > 1:  # Same evaluation key for every seed: common random numbers.
+    if cfg.num_seeds > 1 and not scripted:  # Same evaluation key for every seed: common random numbers.
         protocol = jax.jit(jax.vmap(protocol, in_axes=(0, None, None)))
     out: dict = {"_config": cfg, "_env": env}
     for name in scenarios:
@@ -120,13 +133,17 @@ def main(argv: list[str] | None = None) -> int:
     from otd3_jax.evaluate import summarize, write_tables
 
     try:
-        res = evaluate_policy(cfg.run_dir, names, cfg.targets, cfg.copies, cfg.seed, env_overrides=cfg.env)
+        res = evaluate_policy(cfg.run_dir, names, cfg.targets, cfg.copies, cfg.seed, env_overrides=cfg.env,
+                              scripted=cfg.policy == "hint")
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     tcfg, env = res["_config"], res["_env"]
     out_dir = cfg.out_dir or os.path.join(cfg.run_dir, "eval")
-    label = f"{tcfg.algo}" + (f" ({tcfg.num_seeds} seeds)" if tcfg.num_seeds > 1 else "")
+    if cfg.policy == "hint":
+        label = "hint follower"
+    else:
+        label = f"{tcfg.algo}" + (f" ({tcfg.num_seeds} seeds)" if tcfg.num_seeds > 1 else "")
     label += "".join(f", {o}" for o in cfg.env)
     for name in names:
         rows = {label: summarize(res[name], env.params.dt)}

@@ -126,6 +126,26 @@ def make_protocol(env, policy: Callable, targets: int = 100, copies: int = 16,
     return jax.jit(protocol)
 
 
+def hint_follower(env) -> Callable:
+    """A scripted policy for an env with the path hint (omni actions): drive at full speed towards the
+    hint's waypoint, no rotation. `policy(params, obs (..., D)) -> action (..., 3)`; params unused.
+
+    The planner alone, without learning: how far following the hint gets, with the env's safety filter.
+    Raises ValueError for an env without path_hint or with another action mode.
+    """
+    p = env.params
+    if not p.path_hint or p.action_mode != "omni":
+        raise ValueError(f"the hint follower needs path_hint=True (got {p.path_hint}) and action_mode='omni' "
+                         f"(got {p.action_mode!r})")
+    g = env.layout.guide.start
+
+    def policy(params, obs):
+        c, s = obs[..., g], obs[..., g + 1]  # cos, sin of the waypoint's bearing in the robot frame.
+        return jnp.stack([c, s, jnp.zeros_like(c)], -1)
+
+    return policy
+
+
 # ---------------------------------------------------------------------------------- statistics
 _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
          2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,

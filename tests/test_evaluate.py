@@ -160,7 +160,26 @@ def test_evaluate_command_env_options_are_checked_before_compiling(tmp_path):
                             log=lambda *_: None)
         with pytest.raises(ValueError, match=r"env option.*bogus"):
             evaluate_policy(root, ["eval-3"], targets=2, copies=2, env_overrides=("env.bogus=1",), log=lambda *_: None)
+        with pytest.raises(ValueError, match="path_hint=True"):  # The hint follower needs the hint.
+            evaluate_policy(root, ["eval-3"], targets=2, copies=2, scripted=True, log=lambda *_: None)
     assert compiles.count == 0
+    with pytest.raises(ValueError, match="policy='planner'"):
+        parse([f"run_dir={root}", "policy=planner"])
+    with pytest.raises(ValueError, match="gif=true"):
+        parse([f"run_dir={root}", "policy=hint", "gif=true"])
+
+
+def test_evaluate_command_hint_follower(tmp_path, capsys):
+    """policy=hint runs the scripted hint follower under a run's env options; env.path_hint=true may be
+    added to a run trained without it (the follower reads only the hint)."""
+    from experiments import evaluate
+
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrained", "otd3")
+    assert evaluate.main([f"run_dir={root}", "scenario=eval-2", "targets=3", "copies=2", "policy=hint",
+                          "env.path_hint=true", "env.path_clearance=0.4", f"out_dir={tmp_path}"]) == 0
+    out = capsys.readouterr().out
+    assert "| hint follower, env.path_hint=true, env.path_clearance=0.4 |" in out
+    assert os.path.exists(tmp_path / "eval-2" / "table.csv")
 
 
 def test_failures_extent_and_stall_report(capsys):

@@ -281,15 +281,13 @@ def test_hint_following_policy_reaches_the_goals_of_eval_1(env_mid):
     eval-1's goals with path_clearance = 0.4: the route and its free lines keep the robot clear of the
     geometry the safety filter guards. (Measured with 16 x 50 targets: 99.9 %; with the shortest-path
     hint, 66 %: the rest time out where the filter refuses a step that grazes a doorway post.)"""
-    from otd3_jax.evaluate import make_protocol, summarize
+    from otd3_jax.evaluate import hint_follower, make_protocol, summarize
 
-    g = env_mid.layout.guide.start
-
-    def follow(params, obs):
-        return jnp.stack([obs[..., g], obs[..., g + 1], jnp.zeros_like(obs[..., g])], -1)
-
+    follow = hint_follower(env_mid)
     scenario = env_mid.scenario.replace(num_peds=jnp.zeros_like(env_mid.scenario.num_peds))
     a = make_protocol(env_mid, follow, targets=12, copies=4)(None, jax.random.PRNGKey(0), scenario)
     s = summarize(jax.device_get(a), env_mid.params.dt)
     assert s["success_rate"][0] >= 0.95, s
     assert s["static_collision_rate"][0] == 0.0
+    with pytest.raises(ValueError, match="path_hint"):
+        hint_follower(make("eval-1"))

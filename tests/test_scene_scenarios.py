@@ -229,6 +229,17 @@ def write(tmp_path, text, name="scen.yaml"):
     return str(path)
 
 
+def test_shipped_eval_1_empty_yaml_is_eval_1_without_pedestrians():
+    import os
+
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments", "scenarios",
+                        "eval-1-empty.yaml")
+    got, ref = scenarios.load_yaml(path), PRESETS["eval-1"]
+    assert got.num_peds == 0 and ref.num_peds == 2
+    assert (got.arena, got.segments, got.discs, got.boxes, got.randomize) == (
+        ref.arena, ref.segments, ref.discs, ref.boxes, ref.randomize)
+
+
 def test_yaml_scenario_loads_and_builds(tmp_path):
     path = write(tmp_path, """
         name: my-room
