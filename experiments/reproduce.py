@@ -75,6 +75,9 @@ ABLATIONS = {
     # otd3-path with a route that keeps 0.4 m clearance where it can (the near-obstacle band): through
     # the middle of gaps, not grazing their corners, where the shortest-path hint made policies stall.
     "otd3-path-mid": [*_PATH, "env.path_clearance=0.4"],
+    # The same with D4's own near-obstacle threshold (0.22 m): a route 0.3-0.4 m clear of the 1.0-1.2 m
+    # gaps' sides then passes them unpenalised.
+    "otd3-path-mid22": [*_PATH, "env.path_clearance=0.4", "env.reward.near_threshold=0.22"],
 }
 CONFIGS = {**MAIN, **ABLATIONS}
 LABELS = {"otd3": "O-TD3", "td3": "TD3", "dqn": "DQN"}
