@@ -90,7 +90,7 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
     import jax
 
     from otd3_jax import env as E
-    from otd3_jax.evaluate import hint_follower, make_protocol
+    from otd3_jax.evaluate import check_hint_follower, hint_follower, make_protocol
     from otd3_jax.learner.config import env_kwargs, merge_overrides, validate
     from otd3_jax.learner.run import enable_compilation_cache, load_policy, policy_config
 
@@ -103,6 +103,8 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
         if not scripted and changed & {"num_beams", "obs_bins", "lidar_history", "action_mode", "path_hint",
                                        "path_grid"}:
             raise ValueError(f"{sorted(changed)}: these change the observation or action the policy was trained on")
+    if scripted:  # Before make: building the env already runs (and compiles) array code.
+        check_hint_follower(cfg.env.path_hint, cfg.env.action_mode)
     env = E.make(scenarios[0], share_with=tuple(scenarios), **env_kwargs(cfg))
     if scripted:
         params, policy = None, hint_follower(env)

@@ -126,6 +126,13 @@ def make_protocol(env, policy: Callable, targets: int = 100, copies: int = 16,
     return jax.jit(protocol)
 
 
+def check_hint_follower(path_hint: bool, action_mode: str) -> None:
+    """ValueError unless env options with this path_hint and action_mode can run `hint_follower`."""
+    if not path_hint or action_mode != "omni":
+        raise ValueError(f"the hint follower needs path_hint=True (got {path_hint}) and action_mode='omni' "
+                         f"(got {action_mode!r})")
+
+
 def hint_follower(env) -> Callable:
     """A scripted policy for an env with the path hint (omni actions): drive at full speed towards the
     hint's waypoint, no rotation. `policy(params, obs (..., D)) -> action (..., 3)`; params unused.
@@ -133,10 +140,7 @@ def hint_follower(env) -> Callable:
     The planner alone, without learning: how far following the hint gets, with the env's safety filter.
     Raises ValueError for an env without path_hint or with another action mode.
     """
-    p = env.params
-    if not p.path_hint or p.action_mode != "omni":
-        raise ValueError(f"the hint follower needs path_hint=True (got {p.path_hint}) and action_mode='omni' "
-                         f"(got {p.action_mode!r})")
+    check_hint_follower(env.params.path_hint, env.params.action_mode)
     g = env.layout.guide.start
 
     def policy(params, obs):

@@ -170,15 +170,15 @@ def test_evaluate_command_env_options_are_checked_before_compiling(tmp_path):
 
 
 def test_evaluate_command_hint_follower(tmp_path, capsys):
-    """policy=hint runs the scripted hint follower under a run's env options; env.path_hint=true may be
-    added to a run trained without it (the follower reads only the hint)."""
+    """policy=hint runs the scripted hint follower under a run's env options (one unit: its interval is
+    over copies, not the run's seeds)."""
     from experiments import evaluate
 
-    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrained", "otd3")
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrained", "otd3-path")
     assert evaluate.main([f"run_dir={root}", "scenario=eval-2", "targets=3", "copies=2", "policy=hint",
-                          "env.path_hint=true", "env.path_clearance=0.4", f"out_dir={tmp_path}"]) == 0
+                          "env.path_clearance=0.4", f"out_dir={tmp_path}"]) == 0
     out = capsys.readouterr().out
-    assert "| hint follower, env.path_hint=true, env.path_clearance=0.4 |" in out
+    assert "| hint follower, env.path_clearance=0.4 |" in out
     assert os.path.exists(tmp_path / "eval-2" / "table.csv")
 
 
