@@ -20,9 +20,10 @@ and rewarded along (D4's bearing, progress and speed terms), the direction of a 
 >= need, so no wall crosses it (a wall crossing the line passes within robot_radius of a sample).
 need = robot_radius + PATH_MARGIN; with path_clearance > PATH_MARGIN, need = the smaller of the
 clearances of the line's two ends, clipped to [robot_radius + PATH_MARGIN, robot_radius +
-path_clearance]: a line may not pass nearer geometry than where the robot is and where it heads
-(measured, session 5: the deterministic policy stalled where the shortest-path line grazed a doorway's
-corner at 0.09-0.22 m, facing D4's near-obstacle penalty).
+path_clearance]: a line may not pass nearer geometry than where the robot is and where it heads.
+Why (measured, README): driving at the shortest-path hint's waypoint alone reaches 66 % of eval-1's
+targets without pedestrians, the rest stuck where the safety filter refuses a step that grazes a
+doorway post; with path_clearance = 0.4, 99.9 %.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from otd3_jax.env.scene import FAR, pick_best, static_clearance_xy
 from otd3_jax.env.types import EnvParams, Scene
 
 PATH_MARGIN = 0.05  # Clearance beyond the robot radius a path cell (and a free line) needs.
-PATH_CLEARANCE_COST = 2.0  # Extra cost per metre of a move out of a cell touching geometry (path_clearance > 0).
+PATH_CLEARANCE_COST = 2.0  # Extra cost per metre out of a cell at the needed clearance (path_clearance > 0).
 _NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))  # (di_y, di_x).
 
 
@@ -65,12 +66,6 @@ def _cells(bounds: jax.Array, grid: int) -> tuple[jax.Array, jax.Array, jax.Arra
 def _steps(hx: jax.Array, hy: jax.Array) -> list[jax.Array]:
     """Length of the move to each of the 8 neighbours, in `_NEIGHBOURS` order."""
     return [jnp.sqrt((dx * hx) ** 2 + (dy * hy) ** 2) for dy, dx in _NEIGHBOURS]
-
-
-def free_cells(scene: Scene, params: EnvParams) -> jax.Array:
-    """(G, G) bool: cells whose centre has robot_radius + PATH_MARGIN clearance to static geometry."""
-    X, Y, _, _ = _cells(scene.bounds, params.path_grid)
-    return static_clearance_xy(scene, X, Y) >= params.robot_radius + PATH_MARGIN
 
 
 def _clearance_band(params: EnvParams) -> tuple[float, float]:
@@ -107,7 +102,7 @@ def distance_field(scene: Scene, goal: jax.Array, params: EnvParams) -> jax.Arra
     G = params.path_grid
     X, Y, hx, hy = _cells(scene.bounds, G)
     clear = static_clearance_xy(scene, X, Y)
-    free = clear >= params.robot_radius + PATH_MARGIN
+    free = clear >= _clearance_band(params)[0]  # Free cells: their centre has the needed clearance.
     cost = cell_cost(clear, params)
     d_goal = jnp.sqrt((X - goal[0]) ** 2 + (Y - goal[1]) ** 2)
     gx, gy = _cell_of(goal, scene.bounds, G)
@@ -178,7 +173,7 @@ def waypoint(field: jax.Array, scene: Scene, position: jax.Array, goal: jax.Arra
                                    jnp.concatenate([position[1:], goal[1:], cy]), fence=False)
         need_goal, need_c = _line_need(params, ends[0], ends[1]), _line_need(params, ends[0], ends[2:])
     else:
-        need_goal = need_c = jnp.float32(params.robot_radius + PATH_MARGIN)
+        need_goal = need_c = jnp.float32(_clearance_band(params)[0])
     # VISIBILITY: sample spacing <= 2 robot radii (module docstring) for goals up to 1.5 goal_max_dist
     # away, and for the chain (<= K cell diagonals long, 2K samples) with cells up to 0.57 m (G = 32
     # covers an 18 m arena).
