@@ -13,6 +13,7 @@ from otd3_jax.evaluate import (METRICS, Attempts, follow_goals, goal_sequence, m
                                t_interval, write_tables)
 
 EMPTY = E.ScenarioSpec("empty", arena=(8.0, 8.0))  # Walls only.
+PRETRAINED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrained")
 
 
 def _env(**kw):
@@ -147,7 +148,7 @@ def test_evaluate_command_env_options_are_checked_before_compiling(tmp_path):
     from conftest import CompileCounter
     from experiments.evaluate import evaluate_policy, parse
 
-    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrained", "otd3")
+    root = os.path.join(PRETRAINED, "otd3")
     cfg = parse([f"run_dir={root}", "scenario=eval-3", "env.safety_fallback=evade"])
     assert cfg.env == ("env.safety_fallback=evade",) and cfg.scenario == "eval-3"
     with pytest.raises(ValueError, match="gif=true"):
@@ -174,7 +175,7 @@ def test_evaluate_command_hint_follower(tmp_path, capsys):
     over copies, not the run's seeds)."""
     from experiments import evaluate
 
-    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrained", "otd3-path")
+    root = os.path.join(PRETRAINED, "otd3-path")
     assert evaluate.main([f"run_dir={root}", "scenario=eval-2", "targets=3", "copies=2", "policy=hint",
                           "env.path_clearance=0.4", f"out_dir={tmp_path}"]) == 0
     out = capsys.readouterr().out
@@ -185,7 +186,7 @@ def test_evaluate_command_hint_follower(tmp_path, capsys):
 def test_failures_extent_and_stall_report(capsys):
     from experiments import failures
 
-    run = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrained", "otd3-path")
+    run = os.path.join(PRETRAINED, "otd3-path")
     track = np.array([[1.0, 1.0], [1.1, 0.9], [1.05, 1.2]])
     assert failures.extent(track) == pytest.approx(np.hypot(0.1, 0.3))
     assert failures.main([f"run_dir={run}", "scenario=eval-1", "copies=2", "steps=3", "policy_seed=3"]) == 2

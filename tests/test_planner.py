@@ -279,8 +279,10 @@ def test_bad_path_options(kw):
 def test_hint_following_policy_reaches_the_goals_of_eval_1(env_mid):
     """A policy that only drives at the hint's bearing (full speed, no rotation; no pedestrians) reaches
     eval-1's goals with path_clearance = 0.4: the route and its free lines keep the robot clear of the
-    geometry the safety filter guards. (Measured with 16 x 50 targets: 99.9 %; with the shortest-path
-    hint, 66 %: the rest time out where the filter refuses a step that grazes a doorway post.)"""
+    geometry the safety filter guards. (Measured, 16 x 100 targets under the evasive filter:
+    `python -m experiments.evaluate run_dir=pretrained/<otd3-path-mid|otd3-path>
+    scenario=experiments/scenarios/eval-1-empty.yaml policy=hint` gives 99.9 % with the 0.4 m route,
+    66.2 % with the shortest one: the rest time out where the filter refuses a step that grazes a post.)"""
     from otd3_jax.evaluate import hint_follower, make_protocol, summarize
 
     follow = hint_follower(env_mid)
