@@ -78,6 +78,13 @@ ABLATIONS = {
     # The same with D4's own near-obstacle threshold (0.22 m): a route 0.3-0.4 m clear of the 1.0-1.2 m
     # gaps' sides then passes them unpenalised.
     "otd3-path-mid22": [*_PATH, "env.path_clearance=0.4", "env.reward.near_threshold=0.22"],
+    # otd3-path-mid with an actor that starts as the hint follower and learns a correction to it
+    # (`learner.action_prior=hint`): the planner alone out-reached every learned policy on eval-1.
+    "otd3-path-prior": [*_PATH, "env.path_clearance=0.4", "learner.action_prior=hint"],
+    # otd3-path-prior with five discs instead of two in the rooms half, drawn anywhere: passages of
+    # about a metre between a disc and a wall, where the prior-trained policies stall on eval-1.
+    "otd3-path-clutter": [*_PATH, "env.path_clearance=0.4", "learner.action_prior=hint",
+                          "scenario=train-crowded+experiments/scenarios/train-rooms-cluttered.yaml"],
 }
 CONFIGS = {**MAIN, **ABLATIONS}
 LABELS = {"otd3": "O-TD3", "td3": "TD3", "dqn": "DQN"}

@@ -141,11 +141,10 @@ def hint_follower(env) -> Callable:
     Raises ValueError for an env without path_hint or with another action mode.
     """
     check_hint_follower(env.params.path_hint, env.params.action_mode)
-    g = env.layout.guide.start
+    layout = env.layout
 
     def policy(params, obs):
-        c, s = obs[..., g], obs[..., g + 1]  # cos, sin of the waypoint's bearing in the robot frame.
-        return jnp.stack([c, s, jnp.zeros_like(c)], -1)
+        return observation.hint_action(obs, layout)
 
     return policy
 

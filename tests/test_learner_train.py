@@ -239,6 +239,35 @@ def test_egocentric_networks_see_the_robot_frame_view():
         T.make_trainer(tiny("algo=td3", "learner.egocentric=true"), env=PointEnv(), eval_env=PointEnv())
 
 
+def test_action_prior_starts_as_the_hint_follower_and_learns_a_correction():
+    """learner.action_prior=hint: mu = tanh(MLP + 2 * hint follower); with the MLP's last layer at zero
+    the actor is exactly tanh(2 * follower), and the follower's action turns with the hint's bearing."""
+    from otd3_jax.env import observation
+    from otd3_jax.learner.networks import PRIOR_GAIN
+    tr = T.make_trainer(tiny("env.path_hint=true", "her.strategy=none", "learner.action_prior=hint"))
+    ts = _filled(tr, 2)  # 320 transitions: past learning_starts, so the actor has been updated.
+    lay, obs = tr.env.layout, ts.env_state.obs
+    follower = observation.hint_action(obs, lay)
+    np.testing.assert_allclose(np.linalg.norm(follower[:, :2], axis=-1), 1.0, atol=1e-5)
+    assert np.all(np.asarray(follower[:, 2]) == 0)
+    last = jax.tree.map(jnp.zeros_like, ts.params["actor"]["params"]["MLP_0"]["Dense_2"])
+    zeroed = {**ts.params, "actor": {"params": {"MLP_0": {**ts.params["actor"]["params"]["MLP_0"], "Dense_2": last}}}}
+    np.testing.assert_allclose(tr.policy(zeroed, obs), jnp.tanh(PRIOR_GAIN * follower), atol=1e-6)
+    g = lay.guide.start  # A hint pointing the other way flips the translation.
+    flipped = obs.at[:, g:g + 2].multiply(-1.0)
+    np.testing.assert_allclose(tr.policy(zeroed, flipped)[:, :2], -jnp.tanh(PRIOR_GAIN * follower[:, :2]), atol=1e-6)
+    # Trained params stay finite and differ from the prior (the MLP's correction).
+    a = np.asarray(tr.policy(ts.params, obs))
+    assert np.all(np.isfinite(a)) and np.abs(a - np.asarray(jnp.tanh(PRIOR_GAIN * follower))).max() > 1e-4
+    for bad, word in [(("algo=dqn", "env.path_hint=true", "her.strategy=none", "learner.action_prior=hint"), "algo='dqn'"),
+                      (("learner.action_prior=hint",), "path_hint=False"), (("learner.action_prior=plan",), "one of")]:
+        with pytest.raises(ValueError, match=word):
+            parse_overrides(list(bad))
+    with pytest.raises(ValueError, match="action_prior"):
+        T.make_trainer(tiny("algo=td3", "env.path_hint=true", "learner.action_prior=hint"), env=PointEnv(),
+                       eval_env=PointEnv())
+
+
 def test_four_simulated_devices_train(tmp_path):
     code = textwrap.dedent(f"""
         import os

@@ -103,6 +103,14 @@ def guide_features(pose: jax.Array, aim: jax.Array, length: jax.Array) -> jax.Ar
     return jnp.stack([jnp.cos(e), jnp.sin(e), length / POS_SCALE])
 
 
+def hint_action(obs: jax.Array, layout: ObsLayout) -> jax.Array:
+    """The hint follower's omni action (..., 3) from observations (..., D): a full-speed translation
+    towards the path hint's waypoint, no rotation. Needs a layout with the guide block."""
+    g = layout.guide.start
+    c, s = obs[..., g], obs[..., g + 1]  # cos, sin of the waypoint's bearing in the robot frame.
+    return jnp.stack([c, s, jnp.zeros_like(c)], -1)
+
+
 def pooled(ranges: jax.Array, params: EnvParams) -> jax.Array:
     """The observation's lidar sectors (..., L) in metres from a raw scan (..., num_beams)."""
     return lidar.pool_sectors(ranges, params.obs_bins) if params.obs_bins else ranges

@@ -18,6 +18,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 ALGOS = ("otd3", "td3", "dqn")
 HER_STRATEGIES = ("none", "final", "future")
+ACTION_PRIORS = ("none", "hint")
 
 
 @dataclass
@@ -66,6 +67,10 @@ class LearnerConfig:
     # Not in the paper: the networks see only the robot-frame part of the observation (no world
     # position, heading or goal x, y; `otd3_jax.env.observation.egocentric`). Needs our env.
     egocentric: bool = False
+    # Not in the paper: "hint" adds the hint follower's full-speed step towards the path hint's
+    # waypoint to the actor's pre-tanh output (`networks.Actor`), so that learning starts from the
+    # planner's route and learns a correction. Needs env.path_hint=true, omni actions, a TD3 algo.
+    action_prior: str = "none"
     # Safety-filter transitions (D6) are learned as the collision they prevented: this reward and
     # terminal. Without it a filtered policy never sees a collision and learns to push against
     # obstacles (measured: 70% of actions overridden, 0% success). None = learn them as executed.
@@ -205,6 +210,11 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("her.ratio", 0.0 <= cfg.her.ratio <= 1.0, "in [0, 1]", cfg.her.ratio)
     _check("her.strategy", not (cfg.env.path_hint and cfg.her.strategy != "none"),
            "'none' with env.path_hint=true (the hint depends on the goal; a relabelled goal has none)", cfg.her.strategy)
+    _check("learner.action_prior", L.action_prior in ACTION_PRIORS, f"one of {ACTION_PRIORS}", L.action_prior)
+    _check("learner.action_prior", L.action_prior == "none" or (cfg.env.path_hint and cfg.env.action_mode == "omni"
+                                                                 and cfg.algo != "dqn"),
+           f"'none' unless env.path_hint=true, env.action_mode='omni' and algo is otd3 or td3 (got "
+           f"path_hint={cfg.env.path_hint}, action_mode={cfg.env.action_mode!r}, algo={cfg.algo!r})", L.action_prior)
     _check("curriculum.first_episodes", cfg.curriculum.first_episodes >= 0, ">= 0", cfg.curriculum.first_episodes)
     return cfg
 

@@ -31,16 +31,28 @@ def _seen(view: View, obs: jax.Array) -> jax.Array:
     return obs if view is None else view(obs)
 
 
+# tanh(2) = 0.96: an actor with a prior starts at 96 % of the prior's action along each axis.
+PRIOR_GAIN = 2.0
+
+
 class Actor(nn.Module):
-    """mu(obs) in [-1, 1]^act_dim. obs (..., D) -> (..., A)."""
+    """mu(obs) = tanh(MLP(obs) + PRIOR_GAIN * prior(obs)) in [-1, 1]^act_dim. obs (..., D) -> (..., A).
+
+    `prior(obs (..., D)) -> (..., A)` in [-1, 1] (None: none, the plain TD3 actor): the MLP's last
+    layer starts near zero, so the actor starts as the prior and learns a correction to it.
+    """
 
     hidden: Sequence[int]
     act_dim: int
     view: View = None
+    prior: Callable[[jax.Array], jax.Array] | None = None
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
-        return jnp.tanh(MLP(self.hidden, self.act_dim)(_seen(self.view, obs)))
+        logits = MLP(self.hidden, self.act_dim)(_seen(self.view, obs))
+        if self.prior is not None:
+            logits = logits + PRIOR_GAIN * self.prior(obs)
+        return jnp.tanh(logits)
 
 
 class TwinCritic(nn.Module):
