@@ -241,7 +241,8 @@ def test_egocentric_networks_see_the_robot_frame_view():
 
 def test_action_prior_starts_as_the_hint_follower_and_learns_a_correction():
     """learner.action_prior=hint: mu = tanh(MLP + 2 * hint follower); with the MLP's last layer at zero
-    the actor is exactly tanh(2 * follower), and the follower's action turns with the hint's bearing."""
+    the actor is exactly tanh(2 * follower), and the follower's action turns with the hint's bearing.
+    hint-mix: mu = (1 - m) * follower + m * tanh(MLP), within m of the scaled follower on every axis."""
     from otd3_jax.env import observation
     from otd3_jax.learner.networks import PRIOR_GAIN
     tr = T.make_trainer(tiny("env.path_hint=true", "her.strategy=none", "learner.action_prior=hint"))
@@ -259,7 +260,16 @@ def test_action_prior_starts_as_the_hint_follower_and_learns_a_correction():
     # Trained params stay finite and differ from the prior (the MLP's correction).
     a = np.asarray(tr.policy(ts.params, obs))
     assert np.all(np.isfinite(a)) and np.abs(a - np.asarray(jnp.tanh(PRIOR_GAIN * follower))).max() > 1e-4
+    mixed = T.make_trainer(tiny("env.path_hint=true", "her.strategy=none", "learner.action_prior=hint-mix",
+                                "learner.prior_mix=0.3"))
+    am = np.asarray(mixed.policy(ts.params, obs))  # Same parameter shapes: the MLP is the same network.
+    np.testing.assert_allclose(mixed.policy(zeroed, obs), 0.7 * follower, atol=1e-6)
+    # The learned part moves the action by at most 0.3 per axis, so the step along the route stays >= 0.4.
+    assert np.abs(am - 0.7 * np.asarray(follower)).max() <= 0.3 + 1e-6
+    assert np.all(np.sum(am[:, :2] * np.asarray(follower[:, :2]), -1) >= 0.7 - 0.3 * np.sqrt(2) - 1e-6)
     for bad, word in [(("algo=dqn", "env.path_hint=true", "her.strategy=none", "learner.action_prior=hint"), "algo='dqn'"),
+                      (("env.path_hint=true", "her.strategy=none", "learner.action_prior=hint-mix", "learner.prior_mix=1.0"),
+                       "prior_mix"),
                       (("learner.action_prior=hint",), "path_hint=False"), (("learner.action_prior=plan",), "one of")]:
         with pytest.raises(ValueError, match=word):
             parse_overrides(list(bad))

@@ -18,7 +18,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 ALGOS = ("otd3", "td3", "dqn")
 HER_STRATEGIES = ("none", "final", "future")
-ACTION_PRIORS = ("none", "hint")
+ACTION_PRIORS = ("none", "hint", "hint-mix")
 
 
 @dataclass
@@ -69,8 +69,11 @@ class LearnerConfig:
     egocentric: bool = False
     # Not in the paper: "hint" adds the hint follower's full-speed step towards the path hint's
     # waypoint to the actor's pre-tanh output (`networks.Actor`), so that learning starts from the
-    # planner's route and learns a correction. Needs env.path_hint=true, omni actions, a TD3 algo.
+    # planner's route and learns a correction; "hint-mix" acts (1 - prior_mix) * follower +
+    # prior_mix * tanh(MLP): the learned part bends and slows the follower but cannot stop it
+    # (speed along the route >= 1 - 2 prior_mix). Needs env.path_hint=true, omni actions, a TD3 algo.
     action_prior: str = "none"
+    prior_mix: float = 0.35  # hint-mix's share of the learned action, in (0, 1).
     # Safety-filter transitions (D6) are learned as the collision they prevented: this reward and
     # terminal. Without it a filtered policy never sees a collision and learns to push against
     # obstacles (measured: 70% of actions overridden, 0% success). None = learn them as executed.
@@ -215,6 +218,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
                                                                  and cfg.algo != "dqn"),
            f"'none' unless env.path_hint=true, env.action_mode='omni' and algo is otd3 or td3 (got "
            f"path_hint={cfg.env.path_hint}, action_mode={cfg.env.action_mode!r}, algo={cfg.algo!r})", L.action_prior)
+    _check("learner.prior_mix", 0.0 < L.prior_mix < 1.0, "in (0, 1)", L.prior_mix)
     _check("curriculum.first_episodes", cfg.curriculum.first_episodes >= 0, ">= 0", cfg.curriculum.first_episodes)
     return cfg
 

@@ -31,28 +31,33 @@ def _seen(view: View, obs: jax.Array) -> jax.Array:
     return obs if view is None else view(obs)
 
 
-# tanh(2) = 0.96: an actor with a prior starts at 96 % of the prior's action along each axis.
+# tanh(2) = 0.96: an actor with a logit prior starts at 96 % of the prior's action along each axis.
 PRIOR_GAIN = 2.0
 
 
 class Actor(nn.Module):
-    """mu(obs) = tanh(MLP(obs) + PRIOR_GAIN * prior(obs)) in [-1, 1]^act_dim. obs (..., D) -> (..., A).
+    """mu(obs) in [-1, 1]^act_dim. obs (..., D) -> (..., A).
 
-    `prior(obs (..., D)) -> (..., A)` in [-1, 1] (None: none, the plain TD3 actor): the MLP's last
-    layer starts near zero, so the actor starts as the prior and learns a correction to it.
+    Without a prior, tanh(MLP(obs)) (TD3's actor). With `prior(obs (..., D)) -> (..., A)` in
+    [-1, 1]: tanh(MLP(obs) + PRIOR_GAIN * prior(obs)) when `mix` is 0 (the MLP's last layer starts
+    near zero, so the actor starts as the prior and may learn to leave it), else
+    (1 - mix) * prior(obs) + mix * tanh(MLP(obs)) (the learned part's authority bounded by `mix`).
     """
 
     hidden: Sequence[int]
     act_dim: int
     view: View = None
     prior: Callable[[jax.Array], jax.Array] | None = None
+    mix: float = 0.0
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
         logits = MLP(self.hidden, self.act_dim)(_seen(self.view, obs))
-        if self.prior is not None:
-            logits = logits + PRIOR_GAIN * self.prior(obs)
-        return jnp.tanh(logits)
+        if self.prior is None:
+            return jnp.tanh(logits)
+        if self.mix:
+            return (1.0 - self.mix) * self.prior(obs) + self.mix * jnp.tanh(logits)
+        return jnp.tanh(logits + PRIOR_GAIN * self.prior(obs))
 
 
 class TwinCritic(nn.Module):

@@ -140,9 +140,12 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
     if lc.egocentric and not hasattr(env, "layout"):
         raise ValueError("learner.egocentric=true needs our env (its observation layout)")
     view = functools.partial(observation.egocentric, layout=env.layout) if lc.egocentric else None
-    if lc.action_prior == "hint" and not getattr(getattr(env, "layout", None), "guided", False):
-        raise ValueError("learner.action_prior='hint' needs our env with env.path_hint=true")
-    prior = functools.partial(observation.hint_action, layout=env.layout) if lc.action_prior == "hint" else None
+    prior = None
+    if lc.action_prior != "none":
+        if not getattr(getattr(env, "layout", None), "guided", False):
+            raise ValueError(f"learner.action_prior={lc.action_prior!r} needs our env with env.path_hint=true")
+        prior = functools.partial(observation.hint_action, layout=env.layout)
+    mix = lc.prior_mix if lc.action_prior == "hint-mix" else 0.0
     if is_dqn:
         table = jnp.asarray(twist_table(A, lc.dqn_levels))
         qnet = QNetwork(hidden, table.shape[0], view)
@@ -150,7 +153,7 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         q_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.dqn_lr))
         store_dim = 1
     else:
-        actor, critic = Actor(hidden, A, view, prior), TwinCritic(hidden, view)
+        actor, critic = Actor(hidden, A, view, prior, mix), TwinCritic(hidden, view)
         critic_loss, actor_loss = L.make_td3_losses(actor, critic, lc.discount, lc.policy_noise, lc.noise_clip)
         a_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.actor_lr))
         c_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.critic_lr))
