@@ -85,6 +85,9 @@ ABLATIONS = {
     # about a metre between a disc and a wall, where the prior-trained policies stall on eval-1.
     "otd3-path-clutter": [*_PATH, "env.path_clearance=0.4", "learner.action_prior=hint",
                           "scenario=train-crowded+experiments/scenarios/train-rooms-cluttered.yaml"],
+    # otd3-path-mid acting (1 - 0.35) * hint follower + 0.35 * tanh(MLP) (`learner.action_prior=hint-mix`):
+    # the learned part bends and slows the planner's step but cannot stop it.
+    "otd3-path-mix": [*_PATH, "env.path_clearance=0.4", "learner.action_prior=hint-mix"],
 }
 CONFIGS = {**MAIN, **ABLATIONS}
 LABELS = {"otd3": "O-TD3", "td3": "TD3", "dqn": "DQN"}
