@@ -70,8 +70,9 @@ class LearnerConfig:
     # Not in the paper: "hint" adds the hint follower's full-speed step towards the path hint's
     # waypoint to the actor's pre-tanh output (`networks.Actor`), so that learning starts from the
     # planner's route and learns a correction; "hint-mix" acts (1 - prior_mix) * follower +
-    # prior_mix * tanh(MLP): the learned part bends and slows the follower but cannot stop it
-    # (speed along the route >= 1 - 2 prior_mix). Needs env.path_hint=true, omni actions, a TD3 algo.
+    # prior_mix * tanh(MLP): the learned part bends and slows the follower, and cannot stop it while
+    # prior_mix < 1 / (1 + sqrt 2) = 0.41 (commanded speed along the route >= 1 - (1 + sqrt 2) prior_mix).
+    # Needs env.path_hint=true, omni actions, a TD3 algo.
     action_prior: str = "none"
     prior_mix: float = 0.35  # hint-mix's share of the learned action, in (0, 1).
     # Safety-filter transitions (D6) are learned as the collision they prevented: this reward and
