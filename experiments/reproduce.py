@@ -88,6 +88,9 @@ ABLATIONS = {
     # otd3-path-mid acting (1 - 0.35) * hint follower + 0.35 * tanh(MLP) (`learner.action_prior=hint-mix`):
     # the learned part bends and slows the planner's step but cannot stop it.
     "otd3-path-mix": [*_PATH, "env.path_clearance=0.4", "learner.action_prior=hint-mix"],
+    # otd3-path-mix with the evasive filter looking 4 actions (1 s) ahead at pedestrians, not one: at
+    # 0.6 m/s a pedestrian closes 0.15 m per action, too fast to sidestep once it is one action away.
+    "otd3-path-ahead": [*_PATH, "env.path_clearance=0.4", "learner.action_prior=hint-mix", "env.safety_horizon=4"],
 }
 CONFIGS = {**MAIN, **ABLATIONS}
 LABELS = {"otd3": "O-TD3", "td3": "TD3", "dqn": "DQN"}

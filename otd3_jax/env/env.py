@@ -312,48 +312,70 @@ class NavEnv(Env):
     # ------------------------------------------------------------------ helpers
     def is_safe(self, es: EnvState, body: jax.Array) -> jax.Array:
         """Safety filter (D6, Algorithm 1 lines 10-14): is the pose predicted after dt free? ()"""
-        return self._predicted_clearance(es, body)[0]
+        free, steps, _ = self._predicted_clearance(es, body)
+        return free & (steps == self._horizon)
 
-    def _predicted_clearance(self, es: EnvState, body: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """(safe, pedestrian clearance) () of the pose predicted after dt under twist `body` (3,).
+    @property
+    def _horizon(self) -> int:
+        """Actions of pedestrian look-ahead: safety_horizon with "evade", 1 with "stop"."""
+        return self.params.safety_horizon if self.params.safety_fallback == "evade" else 1
 
-        "stop" checks pedestrians' current discs (D6); "evade" also where they will be after dt at
-        their current velocity, so that the filter acts before a pedestrian reaches the robot.
+    def _predicted_clearance(self, es: EnvState, body: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(statically free, steps clear of pedestrians, pedestrian clearance) () under twist `body` (3,).
+
+        Statically free: the pose predicted after dt is inside the arena and off static geometry by
+        robot_radius + safety_margin. "stop" checks pedestrians' current discs at that pose (D6);
+        "evade" also where they will be at their current velocity after each of the `_horizon`
+        actions, the robot holding `body`, so that the filter acts before a pedestrian reaches it.
+        Steps clear: the leading actions (0.._horizon) with the margin kept; clearance: the smallest.
         """
         p = self.params
-        pred = kinematics.integrate(es.pose, body, p.dt)[:2]
         need = p.robot_radius + p.safety_margin
-        ped = ped_clearance(es.peds, pred, p.ped_radius)
-        if p.safety_fallback == "evade":
-            ahead = es.peds.replace(pos=es.peds.pos + es.peds.vel * p.dt)
-            ped = jnp.minimum(ped, ped_clearance(ahead, pred, p.ped_radius))
-        safe = inside_bounds(es.scene, pred, need) & (static_clearance(es.scene, pred) >= need) & (ped >= need)
-        return safe, ped
+        pose = kinematics.integrate(es.pose, body, p.dt)
+        free = inside_bounds(es.scene, pose[:2], need) & (static_clearance(es.scene, pose[:2]) >= need)
+        clear = ped_clearance(es.peds, pose[:2], p.ped_radius)
+        if p.safety_fallback != "evade":
+            return free, (clear >= need).astype(jnp.int32), clear
+        steps, clear_so_far = jnp.zeros((), jnp.int32), jnp.ones((), bool)
+        for k in range(1, self._horizon + 1):
+            if k > 1:
+                pose = kinematics.integrate(pose, body, p.dt)
+            ahead = es.peds.replace(pos=es.peds.pos + es.peds.vel * (k * p.dt))
+            clear = jnp.minimum(clear, ped_clearance(ahead, pose[:2], p.ped_radius))
+            clear_so_far = clear_so_far & (clear >= need)
+            steps = steps + clear_so_far
+        return free, steps, clear
 
     def safety_filter(self, es: EnvState, body: jax.Array, wheels: jax.Array
                       ) -> tuple[jax.Array, jax.Array, jax.Array]:
         """(body, wheels, overridden): the twist executed for the policy's `body` twist (3,) (D6).
 
         An unsafe twist is replaced by zero velocity ("stop", the paper's hold-pose rule) or, with
-        "evade", by the safe one of EVADE_DIRECTIONS full-speed body-frame translations (and zero)
-        whose predicted pose is farthest from the pedestrians; zero when none is safe. A stopped
+        "evade", by the best of the candidates (the policy's twist, zero, then EVADE_DIRECTIONS
+        full-speed body-frame translations) that are free after dt and clear of pedestrians for at
+        least one action: clear for most actions of the horizon, then farthest from pedestrians; zero
+        when none is. With a horizon of 1 the policy's own unsafe twist never qualifies. A stopped
         robot is still walked into by pedestrians that do not see it (most eval-3 failures).
         """
         p = self.params
-        safe, _ = self._predicted_clearance(es, body)
+        free, steps, _ = self._predicted_clearance(es, body)
+        safe = free & (steps == self._horizon)
         if p.safety_fallback == "stop":
             return jnp.where(safe, body, 0.0), jnp.where(safe, wheels, 0.0), ~safe
         zero = jnp.zeros(3, jnp.float32)
-        best, best_b, best_w = jnp.float32(-FAR), zero, zero
-        # Standing still first, then the translations; a unicycle's only one is straight ahead.
+        best_s, best_c, best_b, best_w, kept = jnp.int32(0), jnp.float32(-FAR), zero, zero, jnp.zeros((), bool)
+        # A unicycle's only translation is straight ahead.
         angles = 2.0 * np.pi * np.arange(EVADE_DIRECTIONS if p.action_mode == "omni" else 1) / EVADE_DIRECTIONS
-        candidates = [(zero, zero)] + [kinematics.execute(jnp.asarray([np.cos(a), np.sin(a), 0.0][: p.action_size],
-                                                                      jnp.float32), p) for a in angles]
-        for b, w in candidates:
-            ok, clear = self._predicted_clearance(es, b)
-            better = ok & (clear > best)
-            best, best_b, best_w = jnp.where(better, clear, best), jnp.where(better, b, best_b), jnp.where(better, w, best_w)
-        return jnp.where(safe, body, best_b), jnp.where(safe, wheels, best_w), ~safe
+        candidates = [(body, wheels), (zero, zero)] + [
+            kinematics.execute(jnp.asarray([np.cos(a), np.sin(a), 0.0][: p.action_size], jnp.float32), p)
+            for a in angles]
+        for i, (b, w) in enumerate(candidates):
+            ok, s, c = self._predicted_clearance(es, b)
+            better = ok & (s >= 1) & ((s > best_s) | ((s == best_s) & (c > best_c)))
+            best_s, best_c = jnp.where(better, s, best_s), jnp.where(better, c, best_c)
+            best_b, best_w = jnp.where(better, b, best_b), jnp.where(better, w, best_w)
+            kept = jnp.where(better, i == 0, kept)  # The policy's own twist is the best there is.
+        return jnp.where(safe, body, best_b), jnp.where(safe, wheels, best_w), ~safe & ~kept
 
     def _respawn(self, seed: jax.Array, scenario: ScenarioData, coefs: RewardCoefs, scan: bool = True,
                  key: jax.Array | None = None) -> EnvState:

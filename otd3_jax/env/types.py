@@ -56,6 +56,10 @@ class EnvParams:
     # "evade" (also checks pedestrians where they will be after dt; moves to the free candidate
     # pose farthest from them). See NavEnv.safety_filter.
     safety_fallback: str = "stop"
+    # Actions of dt over which "evade" looks ahead: pedestrians at their current velocity, the robot
+    # holding the twist. 1 = the next pose only. An action that is not clear over the whole horizon
+    # is replaced by the candidate (itself included) that stays clear longest, then farthest.
+    safety_horizon: int = 1
     # Path hint (not in the paper; see `planner`): observe, and be rewarded along, the direction of a
     # free path to the goal from a geodesic distance field over a path_grid x path_grid grid of the
     # static map, looking up to path_lookahead cells ahead. Goal-dependent: rules out HER.
@@ -101,6 +105,7 @@ class EnvParams:
             ("goal_min_dist", self.goal_min_dist >= 0, ">= 0"),
             ("goal_max_dist", self.goal_max_dist > self.goal_min_dist, "> goal_min_dist"),
             ("safety_margin", self.safety_margin >= 0, ">= 0"),
+            ("safety_horizon", 1 <= self.safety_horizon <= 16, "in [1, 16]"),
             ("ped_radius", self.ped_radius > 0, "> 0"),
             ("max_segments", self.max_segments >= 1, ">= 1"),
             ("max_circles", self.max_circles >= 1, ">= 1"),

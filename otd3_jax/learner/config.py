@@ -37,6 +37,7 @@ class EnvConfig:
     safety_filter: bool = False  # D6; on in the otd3 preset.
     safety_margin: float = 0.05
     safety_fallback: str = "stop"  # D6 stop (hold pose, the paper) | evade (step away from pedestrians).
+    safety_horizon: int = 1  # evade: actions of look-ahead at pedestrians (1 = the next pose only).
     # Not in the paper: observe and follow the direction of a free path to the goal (a geodesic field
     # over a path_grid^2 grid of the static map, `otd3_jax.env.planner`). Needs her.strategy=none.
     path_hint: bool = False
