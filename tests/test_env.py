@@ -8,6 +8,8 @@ Compiling `step` costs tens of seconds on a 2-core CPU, so every test here share
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -563,6 +565,108 @@ def test_evade_fallback_steps_away_from_an_oncoming_pedestrian(start):
                                          mask=jnp.ones_like(peds.mask)))
     b, w, over = run("evade", boxed, jnp.array([0.5, 0.0, 0.0]))
     assert bool(over) and np.allclose(b, 0.0) and np.allclose(w, 0.0)
+
+
+@functools.cache
+def _compiled_filter(**kw):
+    e = make("train-crowded", safety_filter=True, **kw)
+    return jax.jit(lambda es, body: e.safety_filter(es, body, kinematics.execute(body / jnp.array([0.5, 0.5, 2.0]),
+                                                                                  e.params)[1]))
+
+
+def _filter(es, body, **kw):
+    """(executed body twist, overridden) of a train-crowded env's safety filter for a body twist (3,)."""
+    b, _, over = _compiled_filter(**kw)(es, body)
+    return np.asarray(b), bool(over)
+
+
+def one_ped_state(start, pos, vel, pose=(4.0, 4.0, 0.3)):
+    """Copy 0 of `start` in the bare arena with one pedestrian at pos (2,) walking at vel (2,)."""
+    es0 = jax.tree.map(lambda x: x[0], start.pipeline_state)
+    peds = es0.peds.replace(pos=jnp.zeros_like(es0.peds.pos).at[0].set(jnp.asarray(pos)),
+                            vel=jnp.zeros_like(es0.peds.vel).at[0].set(jnp.asarray(vel)),
+                            mask=jnp.zeros_like(es0.peds.mask).at[0].set(True))
+    return es0.replace(pose=jnp.asarray(pose, jnp.float32), scene=jax.tree.map(lambda x: x[0], walls_only(start)),
+                       peds=peds)
+
+
+def test_safety_horizon_acts_before_a_pedestrian_is_one_action_away(start):
+    """A pedestrian 0.65 m off (rim) walking at the standing robot at 0.6 m/s comes within the margin
+    (0.25 m) after 3 actions: horizons 1 and 2 let the robot stand, 3 and 4 move it away, on a twist
+    that stays clear of the pedestrian's constant-velocity path for all 4 actions. 'stop' refuses a horizon."""
+    es = one_ped_state(start, (4.9, 4.0), (-0.6, 0.0))
+    zero = jnp.zeros(3)
+    for h in (1, 2):
+        b, over = _filter(es, zero, safety_fallback="evade", safety_horizon=h)
+        assert not over and np.allclose(b, 0.0), h
+    for h in (3, 4):
+        b, over = _filter(es, zero, safety_fallback="evade", safety_horizon=h)
+        assert over and np.abs(b[:2]).max() > 0.3, (h, b)
+        pose = np.asarray(es.pose)
+        for k in range(1, 5):
+            pose = np.asarray(kinematics.integrate(jnp.asarray(pose), jnp.asarray(b), 0.25))
+            rim = np.hypot(*(pose[:2] - np.array([4.9 - 0.15 * k, 4.0]))) - 0.25
+            assert rim >= 0.25, (h, k, rim)
+    with pytest.raises(ValueError, match=r"safety_horizon=0 is invalid: must be in \[1, 16\]"):
+        make("train-crowded", safety_fallback="evade", safety_horizon=0)
+    with pytest.raises(ValueError, match=r"safety_horizon=2 needs safety_fallback='evade'"):
+        make("train-crowded", safety_fallback="stop", safety_horizon=2)
+
+
+def np_evade(es, body, horizon, need=0.25, dt=0.25):
+    """Reference 'evade' filter in numpy for a bare-arena state: (executed body twist, overridden)."""
+    pos, vel, mask = (np.asarray(x, np.float64) for x in (es.peds.pos, es.peds.vel, es.peds.mask))
+    lo, hi = np.asarray(es.scene.bounds[:2]) + need, np.asarray(es.scene.bounds[2:]) - need
+
+    def score(b):  # (free, steps clear, clearance); near-ties with `need` are flagged as ambiguous.
+        pose, steps, clear, run, amb = np.asarray(es.pose, np.float64), 0, np.inf, True, False
+        for k in range(1, horizon + 1):
+            pose = np.asarray(kinematics.integrate(jnp.asarray(pose, jnp.float32), jnp.asarray(b), dt), np.float64)
+            if k == 1:
+                free = bool(np.all(pose[:2] >= lo) & np.all(pose[:2] <= hi))
+                clear = np_ped_clearance(pose[None, :2], pos, mask, 0.25)[0]
+            clear = min(clear, np_ped_clearance(pose[None, :2], pos + vel * k * dt, mask, 0.25)[0])
+            amb |= abs(clear - need) < 1e-4
+            run &= clear >= need
+            steps += run
+        return free, steps, clear, amb
+
+    free, steps, _, amb = score(body)
+    if free and steps == horizon:
+        return np.asarray(body), False, amb
+    angles = 2 * np.pi * np.arange(8) / 8
+    cands = [np.asarray(body), np.zeros(3)] + [0.5 * np.array([np.cos(a), np.sin(a), 0.0]) for a in angles]
+    best, best_key = (np.zeros(3), True), (0, -np.inf)  # None qualifies: stop, overridden.
+    for i, b in enumerate(cands):
+        f, s, c, a = score(b)
+        amb |= a
+        if f and s >= 1 and (s, c) > best_key:
+            best, best_key = (b, i != 0), (s, c)
+    return best[0], best[1], amb
+
+
+def test_evade_filter_matches_a_numpy_reference(start):
+    """On random pedestrians around the robot and random policy twists, the filter executes what a
+    numpy reference of the rule executes (horizon 1 and 4): the twist itself when it is clear for the
+    whole horizon, else the candidate clear for most actions, then farthest; zero when none is."""
+    rng, params = np.random.default_rng(3), make("train-crowded").params
+    checked = 0
+    for h in (1, 4):
+        for _ in range(40):
+            es0 = one_ped_state(start, (0.0, 0.0), (0.0, 0.0), pose=(*rng.uniform(0.5, 7.5, 2), rng.uniform(-3, 3)))
+            n = int(rng.integers(1, 7))
+            pos = np.asarray(es0.pose[:2]) + rng.uniform(-1.2, 1.2, (6, 2))
+            es = es0.replace(peds=es0.peds.replace(pos=jnp.asarray(pos, jnp.float32),
+                                                   vel=jnp.asarray(rng.uniform(-0.6, 0.6, (6, 2)), jnp.float32),
+                                                   mask=jnp.arange(6) < n))
+            body = jnp.asarray(kinematics.execute(jnp.asarray(rng.uniform(-1, 1, 3), jnp.float32), params)[0])
+            b, over = _filter(es, body, safety_fallback="evade", safety_horizon=h)
+            ref_b, ref_over, ambiguous = np_evade(es, np.asarray(body), h)
+            if ambiguous:
+                continue
+            checked += 1
+            assert over == ref_over and np.allclose(b, ref_b, atol=1e-5), (h, b, ref_b, over, ref_over)
+    assert checked >= 70
 
 
 def test_social_force_keeps_pedestrians_in_bounds(env_b, rollout_b):

@@ -15,14 +15,16 @@ ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
 
 @pytest.mark.parametrize("folder,algo", [("otd3", "otd3"), ("td3", "td3"), ("dqn", "dqn"), ("otd3-evade", "otd3"),
                                          ("otd3-path", "otd3"), ("otd3-path-near22", "otd3"),
-                                         ("otd3-path-mid", "otd3"), ("otd3-path-mix", "otd3")])
+                                         ("otd3-path-mid", "otd3"), ("otd3-path-mix", "otd3"),
+                                         ("otd3-path-ahead", "otd3")])
 def test_pretrained_policy_loads_and_acts(folder, algo):
     params, cfg, policy = load_policy(os.path.join(ROOT, folder))
     assert cfg.algo == algo and cfg.num_seeds == 3
     assert cfg.env.safety_fallback == ("evade" if folder.startswith("otd3-") else "stop")
     assert cfg.env.path_hint == folder.startswith("otd3-path")
-    assert cfg.env.path_clearance == (0.4 if "-mi" in folder else 0.0)
-    assert cfg.learner.action_prior == ("hint-mix" if folder == "otd3-path-mix" else "none")
+    assert cfg.env.path_clearance == (0.4 if folder in ("otd3-path-mid", "otd3-path-mix", "otd3-path-ahead") else 0.0)
+    assert cfg.learner.action_prior == ("hint-mix" if folder in ("otd3-path-mix", "otd3-path-ahead") else "none")
+    assert cfg.env.safety_horizon == (4 if folder == "otd3-path-ahead" else 1)
     leaves = jax.tree.leaves(params)
     assert leaves and all(x.shape[0] == 3 for x in leaves)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)

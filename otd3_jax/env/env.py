@@ -313,21 +313,16 @@ class NavEnv(Env):
     def is_safe(self, es: EnvState, body: jax.Array) -> jax.Array:
         """Safety filter (D6, Algorithm 1 lines 10-14): is the pose predicted after dt free? ()"""
         free, steps, _ = self._predicted_clearance(es, body)
-        return free & (steps == self._horizon)
-
-    @property
-    def _horizon(self) -> int:
-        """Actions of pedestrian look-ahead: safety_horizon with "evade", 1 with "stop"."""
-        return self.params.safety_horizon if self.params.safety_fallback == "evade" else 1
+        return free & (steps == self.params.safety_horizon)
 
     def _predicted_clearance(self, es: EnvState, body: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """(statically free, steps clear of pedestrians, pedestrian clearance) () under twist `body` (3,).
 
         Statically free: the pose predicted after dt is inside the arena and off static geometry by
         robot_radius + safety_margin. "stop" checks pedestrians' current discs at that pose (D6);
-        "evade" also where they will be at their current velocity after each of the `_horizon`
+        "evade" also where they will be at their current velocity after each of the safety_horizon
         actions, the robot holding `body`, so that the filter acts before a pedestrian reaches it.
-        Steps clear: the leading actions (0.._horizon) with the margin kept; clearance: the smallest.
+        Steps clear: the leading actions (0..safety_horizon) with the margin kept; clearance: the smallest.
         """
         p = self.params
         need = p.robot_radius + p.safety_margin
@@ -337,7 +332,7 @@ class NavEnv(Env):
         if p.safety_fallback != "evade":
             return free, (clear >= need).astype(jnp.int32), clear
         steps, clear_so_far = jnp.zeros((), jnp.int32), jnp.ones((), bool)
-        for k in range(1, self._horizon + 1):
+        for k in range(1, p.safety_horizon + 1):
             if k > 1:
                 pose = kinematics.integrate(pose, body, p.dt)
             ahead = es.peds.replace(pos=es.peds.pos + es.peds.vel * (k * p.dt))
@@ -359,7 +354,7 @@ class NavEnv(Env):
         """
         p = self.params
         free, steps, _ = self._predicted_clearance(es, body)
-        safe = free & (steps == self._horizon)
+        safe = free & (steps == self.params.safety_horizon)
         if p.safety_fallback == "stop":
             return jnp.where(safe, body, 0.0), jnp.where(safe, wheels, 0.0), ~safe
         zero = jnp.zeros(3, jnp.float32)

@@ -124,6 +124,9 @@ class EnvParams:
             raise ValueError(f"EnvParams.action_mode={self.action_mode!r}: must be one of {ACTION_MODES}")
         if self.safety_fallback not in SAFETY_FALLBACKS:
             raise ValueError(f"EnvParams.safety_fallback={self.safety_fallback!r}: must be one of {SAFETY_FALLBACKS}")
+        if self.safety_horizon > 1 and self.safety_fallback != "evade":
+            raise ValueError(f"EnvParams.safety_horizon={self.safety_horizon} needs safety_fallback='evade' "
+                             f"(got {self.safety_fallback!r}); 'stop' checks the next pose only")
         if self.ped_model not in PED_MODELS:
             raise ValueError(f"EnvParams.ped_model={self.ped_model!r}: must be one of {PED_MODELS}")
         if self.obs_bins and self.num_beams % self.obs_bins:
