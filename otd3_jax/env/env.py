@@ -354,14 +354,16 @@ class NavEnv(Env):
         """
         p = self.params
         free, steps, _ = self._predicted_clearance(es, body)
-        safe = free & (steps == self.params.safety_horizon)
+        safe = free & (steps == p.safety_horizon)
         if p.safety_fallback == "stop":
             return jnp.where(safe, body, 0.0), jnp.where(safe, wheels, 0.0), ~safe
         zero = jnp.zeros(3, jnp.float32)
         best_s, best_c, best_b, best_w, kept = jnp.int32(0), jnp.float32(-FAR), zero, zero, jnp.zeros((), bool)
         # A unicycle's only translation is straight ahead.
         angles = 2.0 * np.pi * np.arange(EVADE_DIRECTIONS if p.action_mode == "omni" else 1) / EVADE_DIRECTIONS
-        candidates = [(body, wheels), (zero, zero)] + [
+        # The policy's own twist first (kept on ties); with a horizon of 1 it never qualifies, so skip it.
+        own = [(body, wheels)] if p.safety_horizon > 1 else []
+        candidates = own + [(zero, zero)] + [
             kinematics.execute(jnp.asarray([np.cos(a), np.sin(a), 0.0][: p.action_size], jnp.float32), p)
             for a in angles]
         for i, (b, w) in enumerate(candidates):
@@ -369,7 +371,7 @@ class NavEnv(Env):
             better = ok & (s >= 1) & ((s > best_s) | ((s == best_s) & (c > best_c)))
             best_s, best_c = jnp.where(better, s, best_s), jnp.where(better, c, best_c)
             best_b, best_w = jnp.where(better, b, best_b), jnp.where(better, w, best_w)
-            kept = jnp.where(better, i == 0, kept)  # The policy's own twist is the best there is.
+            kept = jnp.where(better, bool(own) and i == 0, kept)  # The policy's own twist is the best there is.
         return jnp.where(safe, body, best_b), jnp.where(safe, wheels, best_w), ~safe & ~kept
 
     def _respawn(self, seed: jax.Array, scenario: ScenarioData, coefs: RewardCoefs, scan: bool = True,
