@@ -614,7 +614,8 @@ def test_safety_horizon_acts_before_a_pedestrian_is_one_action_away(start):
 
 
 def np_evade(es, body, horizon, need=0.25, dt=0.25):
-    """Reference 'evade' filter in numpy for a bare-arena state: (executed body twist, overridden)."""
+    """Reference 'evade' filter in numpy for a bare-arena state (robot poses from `kinematics.integrate`,
+    tested on its own): (executed body twist, overridden, ambiguous, which rule decided)."""
     pos, vel, mask = (np.asarray(x, np.float64) for x in (es.peds.pos, es.peds.vel, es.peds.mask))
     lo, hi = np.asarray(es.scene.bounds[:2]) + need, np.asarray(es.scene.bounds[2:]) - need
 
@@ -633,16 +634,16 @@ def np_evade(es, body, horizon, need=0.25, dt=0.25):
 
     free, steps, _, amb = score(body)
     if free and steps == horizon:
-        return np.asarray(body), False, amb
+        return np.asarray(body), False, amb, "clear"
     angles = 2 * np.pi * np.arange(8) / 8
     cands = [np.asarray(body), np.zeros(3)] + [0.5 * np.array([np.cos(a), np.sin(a), 0.0]) for a in angles]
-    best, best_key = (np.zeros(3), True), (0, -np.inf)  # None qualifies: stop, overridden.
+    best, best_key, case = (np.zeros(3), True), (0, -np.inf), "none qualifies"  # Stop, overridden.
     for i, b in enumerate(cands):
         f, s, c, a = score(b)
         amb |= a
         if f and s >= 1 and (s, c) > best_key:
-            best, best_key = (b, i != 0), (s, c)
-    return best[0], best[1], amb
+            best, best_key, case = (b, i != 0), (s, c), ("own twist best" if i == 0 else "candidate")
+    return best[0], best[1], amb, case
 
 
 def test_evade_filter_matches_a_numpy_reference(start):
@@ -650,7 +651,13 @@ def test_evade_filter_matches_a_numpy_reference(start):
     numpy reference of the rule executes (horizon 1 and 4): the twist itself when it is clear for the
     whole horizon, else the candidate clear for most actions, then farthest; zero when none is."""
     rng, params = np.random.default_rng(3), make("train-crowded").params
-    checked = 0
+    # A hand-found state where the policy's twist is not clear for 4 actions, but clearer than every
+    # candidate: kept, and not flagged as overridden (random states rarely hit this rule).
+    es = one_ped_state(start, (4.566, 4.017), (-0.599, 0.037), pose=(4.0, 4.0, 0.0))
+    own = np.array([-0.4449, -0.2281, 0.0], np.float32)
+    b, over = _filter(es, jnp.asarray(own), safety_fallback="evade", safety_horizon=4)
+    assert np_evade(es, own, 4)[2:] == (False, "own twist best") and not over and np.allclose(b, own)
+    checked, cases = 0, {(4, "own twist best")}
     for h in (1, 4):
         for _ in range(40):
             es0 = one_ped_state(start, (0.0, 0.0), (0.0, 0.0), pose=(*rng.uniform(0.5, 7.5, 2), rng.uniform(-3, 3)))
@@ -661,12 +668,14 @@ def test_evade_filter_matches_a_numpy_reference(start):
                                                    mask=jnp.arange(6) < n))
             body = jnp.asarray(kinematics.execute(jnp.asarray(rng.uniform(-1, 1, 3), jnp.float32), params)[0])
             b, over = _filter(es, body, safety_fallback="evade", safety_horizon=h)
-            ref_b, ref_over, ambiguous = np_evade(es, np.asarray(body), h)
+            ref_b, ref_over, ambiguous, case = np_evade(es, np.asarray(body), h)
             if ambiguous:
                 continue
-            checked += 1
+            checked, cases = checked + 1, cases | {(h, case)}
             assert over == ref_over and np.allclose(b, ref_b, atol=1e-5), (h, b, ref_b, over, ref_over)
     assert checked >= 70
+    # Every rule was exercised: executed as it is, replaced, and (horizon 4) kept as the best there is.
+    assert {(1, "clear"), (1, "candidate"), (4, "clear"), (4, "candidate"), (4, "own twist best")} <= cases, cases
 
 
 def test_social_force_keeps_pedestrians_in_bounds(env_b, rollout_b):

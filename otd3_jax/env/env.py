@@ -311,7 +311,8 @@ class NavEnv(Env):
 
     # ------------------------------------------------------------------ helpers
     def is_safe(self, es: EnvState, body: jax.Array) -> jax.Array:
-        """Safety filter (D6, Algorithm 1 lines 10-14): is the pose predicted after dt free? ()"""
+        """Safety filter (D6, Algorithm 1 lines 10-14): is the pose predicted after dt free, and kept
+        clear of pedestrians over the safety horizon? ()"""
         free, steps, _ = self._predicted_clearance(es, body)
         return free & (steps == self.params.safety_horizon)
 
