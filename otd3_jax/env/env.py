@@ -40,8 +40,8 @@ from otd3_jax._quiet import Env, State
 from otd3_jax.env import kinematics, lidar, observation, pedestrians, planner
 from otd3_jax.env.reward import reward as compute_reward
 from otd3_jax.env.scenarios import ScenarioSpec, get_spec, sample_scene, to_data
-from otd3_jax.env.scene import (FAR, inside_bounds, materialize, ped_clearance, ped_clearance_xy, pick_best,
-                                static_clearance, static_clearance_xy)
+from otd3_jax.env.scene import (FAR, inside_bounds, materialize, ped_clearance, ped_clearance_ahead, ped_clearance_xy,
+                                pick_best, static_clearance, static_clearance_xy)
 from otd3_jax.env.types import EnvParams, EnvState, RewardCoefs, ScenarioData, Scene
 
 EVADE_DIRECTIONS = 8  # Candidate escape translations of the "evade" safety fallback.
@@ -313,34 +313,32 @@ class NavEnv(Env):
     def is_safe(self, es: EnvState, body: jax.Array) -> jax.Array:
         """Safety filter (D6, Algorithm 1 lines 10-14): is the pose predicted after dt free, and kept
         clear of pedestrians over the safety horizon? ()"""
-        free, steps, _ = self._predicted_clearance(es, body)
-        return free & (steps == self.params.safety_horizon)
+        free, steps, _ = self._predicted_clearance(es, body[None])
+        return free[0] & (steps[0] == self.params.safety_horizon)
 
-    def _predicted_clearance(self, es: EnvState, body: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """(statically free, steps clear of pedestrians, pedestrian clearance) () under twist `body` (3,).
+    def _predicted_clearance(self, es: EnvState, bodies: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(statically free, steps clear of pedestrians, pedestrian clearance), each (C,), for twists bodies (C, 3).
 
         Statically free: the pose predicted after dt is inside the arena and off static geometry by
         robot_radius + safety_margin. "stop" checks pedestrians' current discs at that pose (D6);
         "evade" also where they will be at their current velocity after each of the safety_horizon
-        actions, the robot holding `body`, so that the filter acts before a pedestrian reaches it.
+        actions, the robot holding its twist, so that the filter acts before a pedestrian reaches it.
         Steps clear: the leading actions (0..safety_horizon) with the margin kept; clearance: the smallest.
+        All candidates and actions go through two fenced queries (one static, one pedestrian): a
+        query per candidate and action cost about 3x the rest of an env step (bench_env).
         """
         p = self.params
         need = p.robot_radius + p.safety_margin
-        pose = kinematics.integrate(es.pose, body, p.dt)
-        free = inside_bounds(es.scene, pose[:2], need) & (static_clearance(es.scene, pose[:2]) >= need)
-        clear = ped_clearance(es.peds, pose[:2], p.ped_radius)
-        if p.safety_fallback != "evade":
-            return free, (clear >= need).astype(jnp.int32), clear
-        steps, clear_so_far = jnp.zeros((), jnp.int32), jnp.ones((), bool)
-        for k in range(1, p.safety_horizon + 1):
-            if k > 1:
-                pose = kinematics.integrate(pose, body, p.dt)
-            ahead = es.peds.replace(pos=es.peds.pos + es.peds.vel * (k * p.dt))
-            clear = jnp.minimum(clear, ped_clearance(ahead, pose[:2], p.ped_radius))
-            clear_so_far = clear_so_far & (clear >= need)
-            steps = steps + clear_so_far
-        return free, steps, clear
+        twist = bodies.T  # (3, C): candidates on the minor axis (see scene.pick_best).
+        pose = kinematics.integrate(jnp.broadcast_to(es.pose[:, None], twist.shape), twist, p.dt)
+        poses = [pose]
+        for _ in range(1, p.safety_horizon):
+            poses.append(kinematics.integrate(poses[-1], twist, p.dt))
+        px, py = jnp.stack([q[0] for q in poses]), jnp.stack([q[1] for q in poses])  # (H, C)
+        free = inside_bounds(es.scene, pose[:2].T, need) & (static_clearance_xy(es.scene, pose[0], pose[1]) >= need)
+        dt = p.dt if p.safety_fallback == "evade" else None
+        clear = jax.lax.cummin(ped_clearance_ahead(es.peds, px, py, p.ped_radius, dt), axis=0)  # (H, C)
+        return free, jnp.sum(clear >= need, axis=0, dtype=jnp.int32), clear[-1]
 
     def safety_filter(self, es: EnvState, body: jax.Array, wheels: jax.Array
                       ) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -354,25 +352,26 @@ class NavEnv(Env):
         robot is still walked into by pedestrians that do not see it (most eval-3 failures).
         """
         p = self.params
-        free, steps, _ = self._predicted_clearance(es, body)
-        safe = free & (steps == p.safety_horizon)
+        zero = jnp.zeros(3, jnp.float32)
+        if p.safety_fallback == "stop":
+            candidates = [(body, wheels)]
+        else:  # A unicycle's only translation is straight ahead.
+            angles = 2.0 * np.pi * np.arange(EVADE_DIRECTIONS if p.action_mode == "omni" else 1) / EVADE_DIRECTIONS
+            candidates = [(body, wheels), (zero, zero)] + [
+                kinematics.execute(jnp.asarray([np.cos(a), np.sin(a), 0.0][: p.action_size], jnp.float32), p)
+                for a in angles]
+        free, steps, clear = self._predicted_clearance(es, jnp.stack([b for b, _ in candidates]))
+        safe = free[0] & (steps[0] == p.safety_horizon)
         if p.safety_fallback == "stop":
             return jnp.where(safe, body, 0.0), jnp.where(safe, wheels, 0.0), ~safe
-        zero = jnp.zeros(3, jnp.float32)
         best_s, best_c, best_b, best_w, kept = jnp.int32(0), jnp.float32(-FAR), zero, zero, jnp.zeros((), bool)
-        # A unicycle's only translation is straight ahead.
-        angles = 2.0 * np.pi * np.arange(EVADE_DIRECTIONS if p.action_mode == "omni" else 1) / EVADE_DIRECTIONS
-        # The policy's own twist first (kept on ties); with a horizon of 1 it never qualifies, so skip it.
-        own = [(body, wheels)] if p.safety_horizon > 1 else []
-        candidates = own + [(zero, zero)] + [
-            kinematics.execute(jnp.asarray([np.cos(a), np.sin(a), 0.0][: p.action_size], jnp.float32), p)
-            for a in angles]
+        # The policy's own twist first (kept on ties); with a horizon of 1 it never qualifies.
         for i, (b, w) in enumerate(candidates):
-            ok, s, c = self._predicted_clearance(es, b)
-            better = ok & (s >= 1) & ((s > best_s) | ((s == best_s) & (c > best_c)))
+            s, c = steps[i], clear[i]
+            better = free[i] & (s >= 1) & ((s > best_s) | ((s == best_s) & (c > best_c)))
             best_s, best_c = jnp.where(better, s, best_s), jnp.where(better, c, best_c)
             best_b, best_w = jnp.where(better, b, best_b), jnp.where(better, w, best_w)
-            kept = jnp.where(better, bool(own) and i == 0, kept)  # The policy's own twist is the best there is.
+            kept = jnp.where(better, i == 0, kept)  # The policy's own twist is the best there is.
         return jnp.where(safe, body, best_b), jnp.where(safe, wheels, best_w), ~safe & ~kept
 
     def _respawn(self, seed: jax.Array, scenario: ScenarioData, coefs: RewardCoefs, scan: bool = True,

@@ -181,6 +181,28 @@ def _ped_clearance_xy(peds: Pedestrians, px: jax.Array, py: jax.Array, ped_radiu
     return best
 
 
+def ped_clearance_ahead(peds: Pedestrians, px: jax.Array, py: jax.Array, ped_radius: float,
+                        dt: float | None) -> jax.Array:
+    """Pedestrian clearance of points px, py (H, ...) at H successive times, computed once (fenced).
+
+    Row k is measured from every pedestrian where it will be after (k + 1) * dt at its current
+    velocity; row 0 also from where it is now. dt None: row 0 only from where they are now (H = 1).
+    """
+    def fn():
+        shape = (px.shape[0],) + (1,) * (px.ndim - 1)
+        ahead = (jnp.arange(1, px.shape[0] + 1, dtype=jnp.float32) * (0.0 if dt is None else dt)).reshape(shape)
+        best = jnp.full(px.shape, FAR, jnp.float32)
+        for j in range(peds.pos.shape[0]):
+            now = jnp.sqrt((px[:1] - peds.pos[j, 0]) ** 2 + (py[:1] - peds.pos[j, 1]) ** 2) - ped_radius
+            d = now if dt is None else jnp.minimum(
+                jnp.concatenate([now, jnp.full(px[1:].shape, FAR, jnp.float32)]),
+                jnp.sqrt((px - (peds.pos[j, 0] + peds.vel[j, 0] * ahead)) ** 2
+                         + (py - (peds.pos[j, 1] + peds.vel[j, 1] * ahead)) ** 2) - ped_radius)
+            best = jnp.minimum(best, jnp.where(peds.mask[j], d, FAR))
+        return best
+    return materialize(fn, px)
+
+
 def pick_best(score: jax.Array, *values: jax.Array) -> tuple[jax.Array, ...]:
     """For score (..., T) and values each (..., T): values[..., argmax(score)] (first maximum wins).
 
