@@ -53,6 +53,7 @@ MAIN = {
 }
 _EVADE = ["algo=otd3", "env.safety_fallback=evade"]
 _PATH = [*_EVADE, "env.path_hint=true", "her.strategy=none", "scenario=train-crowded+train-rooms"]
+_MIX = [*_PATH, "env.path_clearance=0.4", "learner.action_prior=hint-mix"]
 ABLATIONS = {
     "otd3-no-her": ["algo=otd3", "her.strategy=none"],
     "otd3-no-filter": ["algo=otd3", "env.safety_filter=false"],
@@ -87,10 +88,10 @@ ABLATIONS = {
                           "scenario=train-crowded+experiments/scenarios/train-rooms-cluttered.yaml"],
     # otd3-path-mid acting (1 - 0.35) * hint follower + 0.35 * tanh(MLP) (`learner.action_prior=hint-mix`):
     # the learned part bends and slows the planner's step but cannot stop it.
-    "otd3-path-mix": [*_PATH, "env.path_clearance=0.4", "learner.action_prior=hint-mix"],
+    "otd3-path-mix": _MIX,
     # otd3-path-mix with the evasive filter looking 4 actions (1 s) ahead at pedestrians, not one: at
     # 0.6 m/s a pedestrian closes 0.15 m per action, too fast to sidestep once it is one action away.
-    "otd3-path-ahead": [*_PATH, "env.path_clearance=0.4", "learner.action_prior=hint-mix", "env.safety_horizon=4"],
+    "otd3-path-ahead": [*_MIX, "env.safety_horizon=4"],
 }
 CONFIGS = {**MAIN, **ABLATIONS}
 LABELS = {"otd3": "O-TD3", "td3": "TD3", "dqn": "DQN"}

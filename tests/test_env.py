@@ -531,6 +531,19 @@ def test_safety_filter_straight_at_a_wall(env_b, step_b, start):
     assert np.all(overrides[-1] == 1.0) and np.all(overrides[0] == 0.0)
 
 
+@functools.cache
+def _compiled_filter(**kw):
+    e = make("train-crowded", safety_filter=True, **kw)
+    return jax.jit(lambda es, body: e.safety_filter(es, body, kinematics.execute(body / jnp.array([0.5, 0.5, 2.0]),
+                                                                                  e.params)[1]))
+
+
+def _filter(es, body, **kw):
+    """(executed body twist, overridden) of a train-crowded env's safety filter for a body twist (3,)."""
+    b, _, over = _compiled_filter(**kw)(es, body)
+    return np.asarray(b), bool(over)
+
+
 def test_evade_fallback_steps_away_from_an_oncoming_pedestrian(start):
     """`safety_fallback=evade`: a pedestrian about to walk into a robot standing still makes it move away;
     "stop" (D6) sees the pedestrian's current disc as clear and lets it be walked into; a safe action
@@ -544,8 +557,7 @@ def test_evade_fallback_steps_away_from_an_oncoming_pedestrian(start):
     zero = jnp.zeros(3)
 
     def run(fallback, state, body):
-        e = make("train-crowded", safety_filter=True, safety_fallback=fallback)
-        return jax.jit(e.safety_filter)(state, body, kinematics.execute(body / jnp.array([0.5, 0.5, 2.0]), e.params)[1])
+        return _compiled_filter(safety_fallback=fallback)(state, body)
 
     b, w, over = run("stop", es, zero)
     assert not bool(over) and np.allclose(b, 0.0)  # The current disc is 0.35 m off: "safe".
@@ -565,19 +577,6 @@ def test_evade_fallback_steps_away_from_an_oncoming_pedestrian(start):
                                          mask=jnp.ones_like(peds.mask)))
     b, w, over = run("evade", boxed, jnp.array([0.5, 0.0, 0.0]))
     assert bool(over) and np.allclose(b, 0.0) and np.allclose(w, 0.0)
-
-
-@functools.cache
-def _compiled_filter(**kw):
-    e = make("train-crowded", safety_filter=True, **kw)
-    return jax.jit(lambda es, body: e.safety_filter(es, body, kinematics.execute(body / jnp.array([0.5, 0.5, 2.0]),
-                                                                                  e.params)[1]))
-
-
-def _filter(es, body, **kw):
-    """(executed body twist, overridden) of a train-crowded env's safety filter for a body twist (3,)."""
-    b, _, over = _compiled_filter(**kw)(es, body)
-    return np.asarray(b), bool(over)
 
 
 def one_ped_state(start, pos, vel, pose=(4.0, 4.0, 0.3)):

@@ -189,17 +189,16 @@ def ped_clearance_ahead(peds: Pedestrians, px: jax.Array, py: jax.Array, ped_rad
     velocity; row 0 also from where it is now. dt None: row 0 only from where they are now (H = 1).
     """
     def fn():
-        shape = (px.shape[0],) + (1,) * (px.ndim - 1)
-        ahead = (jnp.arange(1, px.shape[0] + 1, dtype=jnp.float32) * (0.0 if dt is None else dt)).reshape(shape)
+        now = _ped_clearance_xy(peds, px[:1], py[:1], ped_radius)  # (1, ...)
+        if dt is None:
+            return now
+        ahead = (jnp.arange(1, px.shape[0] + 1, dtype=jnp.float32) * dt).reshape((-1,) + (1,) * (px.ndim - 1))
         best = jnp.full(px.shape, FAR, jnp.float32)
         for j in range(peds.pos.shape[0]):
-            now = jnp.sqrt((px[:1] - peds.pos[j, 0]) ** 2 + (py[:1] - peds.pos[j, 1]) ** 2) - ped_radius
-            d = now if dt is None else jnp.minimum(
-                jnp.concatenate([now, jnp.full(px[1:].shape, FAR, jnp.float32)]),
-                jnp.sqrt((px - (peds.pos[j, 0] + peds.vel[j, 0] * ahead)) ** 2
-                         + (py - (peds.pos[j, 1] + peds.vel[j, 1] * ahead)) ** 2) - ped_radius)
+            d = jnp.sqrt((px - (peds.pos[j, 0] + peds.vel[j, 0] * ahead)) ** 2
+                         + (py - (peds.pos[j, 1] + peds.vel[j, 1] * ahead)) ** 2) - ped_radius
             best = jnp.minimum(best, jnp.where(peds.mask[j], d, FAR))
-        return best
+        return best.at[0].min(now[0])
     return materialize(fn, px)
 
 
