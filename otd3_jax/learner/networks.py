@@ -11,8 +11,25 @@ import jax.numpy as jnp
 import numpy as np
 
 
+LAST_INIT_SCALE = 3e-3  # Output layer weights ~ U(-3e-3, 3e-3) (DDPG's final-layer init), biases 0.
+
+
+def symmetric_uniform(scale: float) -> Callable:
+    """A kernel initializer drawing from U(-scale, scale).
+
+    Why not `nn.initializers.uniform(scale)`: that draws from [0, scale); with ReLU features (all >= 0)
+    every output then starts positive (measured: an untrained actor's mean action was +0.15 per axis).
+    """
+
+    def init(key: jax.Array, shape, dtype=jnp.float32) -> jax.Array:
+        return jax.random.uniform(key, shape, dtype, minval=-scale, maxval=scale)
+
+    return init
+
+
 class MLP(nn.Module):
-    """ReLU MLP with LayerNorm after each hidden layer (stabilises TD3 at the paper's lr 3e-3)."""
+    """ReLU MLP with LayerNorm after each hidden layer (stabilises TD3 at the paper's lr 3e-3; not in
+    Fujimoto et al.'s TD3, used here by every preset) and a small symmetric output layer."""
 
     hidden: Sequence[int]
     out: int
@@ -21,7 +38,7 @@ class MLP(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         for h in self.hidden:
             x = nn.relu(nn.LayerNorm()(nn.Dense(h)(x)))
-        return nn.Dense(self.out, kernel_init=nn.initializers.uniform(3e-3))(x)
+        return nn.Dense(self.out, kernel_init=symmetric_uniform(LAST_INIT_SCALE))(x)
 
 
 View = Callable[[jax.Array], jax.Array] | None  # What a network sees of obs (..., D); None: all of it.
