@@ -85,7 +85,7 @@ class LearnerConfig:
     dqn_levels: int = 3  # Discrete levels per action dimension: 3 -> {-1, 0, 1}^3 = 27 twists.
     eps_start: float = 1.0
     eps_end: float = 0.05
-    eps_decay_steps: int = 200_000  # Env transitions (all copies) over which epsilon decays.
+    eps_decay_steps: int = 200_000  # Env transitions (all copies) over which epsilon decays, after learning_starts.
     target_update_every: int = 0  # DQN hard target update period in updates; 0 = Polyak with tau.
 
 

@@ -275,8 +275,7 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         k_r, k_n = jax.random.split(key)
         warm = ts.env_steps < cfg.learning_starts
         if is_dqn:
-            frac = jnp.clip(ts.env_steps / lc.eps_decay_steps, 0.0, 1.0)
-            eps = jnp.where(warm, 1.0, lc.eps_start + frac * (lc.eps_end - lc.eps_start))
+            eps = epsilon(ts.env_steps, cfg)
             greedy = jnp.argmax(qnet.apply(ts.params["q"], obs), axis=-1)
             rand = jax.random.randint(k_r, (N,), 0, table.shape[0])
             idx = jnp.where(jax.random.uniform(k_n, (N,)) < eps, rand, greedy)
@@ -359,6 +358,17 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         return None if mesh is None else _state_sharding(mesh, ts)
 
     return Trainer(cfg, env, eval_env, init, chunk, evaluate, policy, update, stages, mesh, state_sharding)
+
+
+def epsilon(env_steps: jax.Array, cfg: TrainConfig) -> jax.Array:
+    """DQN's exploration rate () after `env_steps` transitions (all copies).
+
+    1 during the uniform-random warm-up (`learning_starts`), then linear from eps_start to eps_end over
+    `eps_decay_steps` transitions counted from `learning_starts`, then eps_end.
+    """
+    lc = cfg.learner
+    frac = jnp.clip((env_steps - cfg.learning_starts) / lc.eps_decay_steps, 0.0, 1.0)
+    return jnp.where(env_steps < cfg.learning_starts, 1.0, lc.eps_start + frac * (lc.eps_end - lc.eps_start))
 
 
 def num_chunks(cfg: TrainConfig) -> int:
