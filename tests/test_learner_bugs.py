@@ -5,9 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from otd3_jax.learner import buffer as B
 from otd3_jax.learner import train as T
 from otd3_jax.learner.config import parse_overrides
 from otd3_jax.learner.networks import Actor
+from otd3_jax.learner.relabel import GoalFns, her_share, relabel_batch
 
 
 def test_fresh_actor_is_centred_and_last_layer_is_symmetric():
@@ -37,3 +39,101 @@ def test_dqn_epsilon_decays_from_learning_starts():
     cfg = parse_overrides(["algo=dqn", "learning_starts=1000", "learner.eps_decay_steps=4000",
                            "learner.eps_start=0.5", "learner.eps_end=0.1"])
     assert eps(999) == 1.0 and eps(1000) == pytest.approx(0.5) and eps(3000) == pytest.approx(0.3)
+
+
+# A hand-built buffer for relabelling: obs = [x, y, goal x, goal y]; the achieved position is (x, y).
+# Copy 0: episode 0 = steps 0-4, collides at step 4; episode 1 = steps 5-9, times out; episode 2 =
+# steps 10-13, reaches its goal; episode 3 = steps 14-19, running. Copy 1: episode 0 = steps 0-9,
+# collides at step 9; episode 1 = steps 10-19, running. At step t copy n is at (t + 100 n, 0) and
+# moves to (t + 1 + 100 n, 0), except on a collision step, which ends at the collision pose
+# (t + 0.5 + 100 n, 7): a position no other step reaches.
+COLLIDE = {0: (4,), 1: (9,)}
+TIMEOUT = {0: (9,), 1: ()}
+SUCCESS = {0: (13,), 1: ()}
+STEPS = 20
+FNS = GoalFns(achieved_goal=lambda o: o[..., :2], relabel=lambda o, g: o.at[..., 2:4].set(g),
+              relabel_transition=lambda no, g, d0: (jnp.zeros(no.shape[:-1]), jnp.zeros(no.shape[:-1], bool)))
+
+
+def _hand_buffer() -> B.Buffer:
+    n = 2
+    buf = B.init(n, 32, 4, 1, jnp.array([[0.0, 0.0], [100.0, 0.0]]))
+    for t in range(STEPS):
+        x = t + 100.0 * np.arange(n)
+        hit = np.array([t in COLLIDE[i] for i in range(n)])
+        ok = np.array([t in SUCCESS[i] for i in range(n)])
+        done = hit | ok | np.array([t in TIMEOUT[i] for i in range(n)])
+        obs = np.stack([x, 0 * x, 0 * x, 0 * x], -1)
+        nxt = np.where(hit[:, None], np.stack([x + 0.5, 0 * x + 7.0, 0 * x, 0 * x], -1),
+                       np.stack([x + 1.0, 0 * x, 0 * x, 0 * x], -1))
+        final = np.where(hit[:, None], obs[:, :2], nxt[:, :2])  # Before the collision (train.py's rule).
+        buf = B.insert(buf, jnp.asarray(obs), jnp.zeros((n, 1)), jnp.zeros(n), jnp.asarray(nxt), jnp.asarray(hit | ok),
+                       jnp.asarray(done), jnp.asarray(ok), jnp.asarray(final), jnp.asarray(nxt[:, :2]),
+                       collided=jnp.asarray(hit))
+    return buf
+
+
+def _relabel_all(buf, strategy, key, ratio=None, reps=200):
+    """Relabel every stored transition `reps` times: (rows, cols, out) as NumPy."""
+    rows, cols = np.meshgrid(np.arange(buf.num_envs), np.arange(STEPS), indexing="ij")
+    rows, cols = np.tile(rows.ravel(), reps), np.tile(cols.ravel(), reps)
+    r, c = jnp.asarray(rows), jnp.asarray(cols)
+    kw = {} if ratio is None else dict(ratio=ratio)
+    out = relabel_batch(buf, r, c, B.gather(buf, r, c), key, strategy, 1, FNS, 1.0, **kw)
+    return rows, cols, {k: np.asarray(v) for k, v in out.items()}
+
+
+def _episode(n: int, t: int) -> tuple[int, str]:
+    """(last step, how it ended: collided | timeout | success | running) of the episode holding step t
+    of copy n (last = STEPS - 1 while running)."""
+    ends = sorted(COLLIDE[n] + TIMEOUT[n] + SUCCESS[n])
+    last = min([e for e in ends if e >= t], default=None)
+    if last is None:
+        return STEPS - 1, "running"
+    return last, "collided" if last in COLLIDE[n] else "timeout" if last in TIMEOUT[n] else "success"
+
+
+def test_future_relabelling_never_uses_the_collision_pose():
+    """D7: a collided episode is relabelled with positions reached before the collision. `future` drew
+    from every later next_obs, the last of which is the collision pose."""
+    buf = _hand_buffer()
+    rows, cols, out = _relabel_all(buf, "future", jax.random.PRNGKey(0))
+    use = out["relabelled"]
+    goal = out["obs"][:, 2:4]
+    assert use.sum() > 1000
+    assert not (goal[use, 1] == 7.0).any(), "a relabelled goal is a collision pose"
+    seen_last = False
+    for i in np.nonzero(use)[0]:
+        n, t = rows[i], cols[i]
+        last, how = _episode(n, t)
+        assert how != "running", "a running episode was relabelled"
+        hit = how == "collided"
+        x = goal[i, 0] - 100.0 * n
+        np.testing.assert_array_equal(out["next_obs"][i, 2:4], goal[i])  # Both observations get the goal.
+        if hit and t == last:  # The collision step itself: the position it started from (its own obs).
+            assert x == t
+            seen_last = True
+        else:  # Positions reached at later steps of the same episode, before any collision.
+            assert t + 1 <= x <= (last if hit else last + 1), (n, t, x)
+    assert seen_last
+    # Every allowed later position is drawn for an early step of the collided episode (not a constant).
+    early = use & (rows == 0) & (cols == 0)
+    assert set(goal[early, 0]) == {1.0, 2.0, 3.0, 4.0}
+
+
+def test_her_ratio_is_the_share_of_eligible_transitions_relabelled():
+    """her.ratio sets the relabelled share of eligible transitions (relabel_batch used 0.5 for final
+    and k / (k + 1) for future whatever the config said)."""
+    buf = _hand_buffer()
+    rows, cols = np.meshgrid(np.arange(2), np.arange(STEPS), indexing="ij")
+    status = {(n, t): _episode(n, t)[1] for n, t in zip(rows.ravel(), cols.ravel())}
+    for strategy, ok in (("final", {"collided", "timeout"}), ("future", {"collided", "timeout", "success"})):
+        for ratio in (0.2, 0.8):
+            rows, cols, out = _relabel_all(buf, strategy, jax.random.PRNGKey(int(ratio * 10)), ratio=ratio, reps=500)
+            eligible = np.array([status[n, t] in ok for n, t in zip(rows, cols)])
+            use = out["relabelled"]
+            assert not use[~eligible].any()
+            assert abs(use[eligible].mean() - ratio) < 0.02, (strategy, ratio, use[eligible].mean())
+    # Default (ratio None): final 1/2, future k / (k + 1).
+    assert her_share("final", 1, None) == 0.5 and her_share("future", 4, None) == 0.8
+    assert her_share("future", 4, 0.3) == 0.3

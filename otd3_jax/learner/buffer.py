@@ -14,9 +14,11 @@ Read the buffer through `gather`, `next_obs_at`, `episode_at`, `episode_info` (a
 
 Each copy's episodes therefore occupy consecutive columns (wrapping around). A small per-copy episode
 table (indexed by episode id mod `columns`) records each episode's start position, its final
-achieved position (the pre-collision position when it ended in a collision, D7), its last column and
-how it ended. It is packed too: `table` (columns, num_envs, 8) float32, one 32-byte entry per
-(slot, copy) = id | start (2) | final (2) | end | status | unused, the integer fields bit-cast.
+achieved position (the pre-collision position when it ended in a collision, D7), its last column,
+how it ended and whether it ended in a collision (then its last transition's next_obs is the collision
+pose, which `future` relabelling must not use as a goal). It is packed too: `table` (columns,
+num_envs, 8) float32, one 32-byte entry per (slot, copy) = id | start (2) | final (2) | end | status |
+collided, the integer fields bit-cast (collided 0 / 1; buffers saved before it existed hold 0 there).
 Hindsight relabelling (`relabel.py`) reads it at sampling time, which serves the paper's "store the
 episode again with the final position as goal" without a second copy of the data.
 
@@ -31,7 +33,7 @@ import jax.numpy as jnp
 from flax import struct
 
 RUNNING, FAILED, SUCCEEDED = 0, 1, 2
-TABLE_W = 8  # id | start x, y | final x, y | end | status | unused
+TABLE_W = 8  # id | start x, y | final x, y | end | status | collided
 
 
 @struct.dataclass
@@ -72,14 +74,15 @@ _i2f = lambda x: jax.lax.bitcast_convert_type(x.astype(jnp.int32), jnp.float32) 
 _f2i = lambda x: jax.lax.bitcast_convert_type(x, jnp.int32)  # noqa: E731
 
 
-def _pack_ep(id, start, final, end, status) -> jax.Array:
-    """Episode-table entries (..., 8) from id, end, status (...) int and start, final (..., 2)."""
+def _pack_ep(id, start, final, end, status, collided) -> jax.Array:
+    """Episode-table entries (..., 8) from id, end, status, collided (...) int / bool and start, final (..., 2)."""
     return jnp.concatenate([_i2f(id)[..., None], start, final, _i2f(end)[..., None], _i2f(status)[..., None],
-                            jnp.zeros_like(start[..., :1])], axis=-1)
+                            _i2f(collided)[..., None]], axis=-1)
 
 
 def _unpack_ep(e: jax.Array) -> dict[str, jax.Array]:
-    return dict(id=_f2i(e[..., 0]), start=e[..., 1:3], final=e[..., 3:5], end=_f2i(e[..., 5]), status=_f2i(e[..., 6]))
+    return dict(id=_f2i(e[..., 0]), start=e[..., 1:3], final=e[..., 3:5], end=_f2i(e[..., 5]), status=_f2i(e[..., 6]),
+                collided=_f2i(e[..., 7]) != 0)
 
 
 def columns_for(capacity: int, num_envs: int) -> int:
@@ -92,7 +95,7 @@ def init(num_envs: int, columns: int, obs_dim: int, act_dim: int, start_pos: jax
     N, C = num_envs, columns
     i = lambda v: jnp.full((C, N), v, jnp.int32)  # noqa: E731
     z2 = jnp.zeros((C, N, 2), jnp.float32)
-    table = _pack_ep(i(-1).at[0].set(0), z2.at[0].set(start_pos), z2, i(0), i(RUNNING))
+    table = _pack_ep(i(-1).at[0].set(0), z2.at[0].set(start_pos), z2, i(0), i(RUNNING), i(0))
     return Buffer(data=jnp.zeros((C, N, 2 * obs_dim + act_dim + 3), jnp.float32), episode=i(-1),
                   col=jnp.zeros((), jnp.int32), table=table, cur_ep=jnp.zeros((N,), jnp.int32),
                   obs_dim=obs_dim, act_dim=act_dim)
@@ -111,7 +114,7 @@ def size(buf: Buffer) -> jax.Array:
 
 
 def insert(buf: Buffer, obs, action, reward, next_obs, terminal, done, succeeded, final_pos, next_start,
-           overridden=None) -> Buffer:
+           overridden=None, collided=None) -> Buffer:
     """Write one transition per copy (one column) and close the episodes that ended.
 
     Args:
@@ -119,8 +122,11 @@ def insert(buf: Buffer, obs, action, reward, next_obs, terminal, done, succeeded
       final_pos: (N, 2) the position to relabel with if this step ends the episode.
       next_start: (N, 2) where the next episode starts (used when done).
       overridden: (N,) safety-filter flags (default: none).
+      collided: (N,) whether this step ended the episode in a collision (default: none; read only when
+        done). Then `final_pos` should be the position before the collision (D7).
     """
     overridden = jnp.zeros_like(done) if overridden is None else overridden
+    collided = jnp.zeros_like(done) if collided is None else collided
     C, N = buf.columns, buf.num_envs
     c = buf.col % C
     D = buf.obs_dim
@@ -141,14 +147,14 @@ def insert(buf: Buffer, obs, action, reward, next_obs, terminal, done, succeeded
     status = jnp.where(succeeded, SUCCEEDED, FAILED)
     table = buf.table.at[slot, n].set(_pack_ep(
         e["id"], e["start"], jnp.where(done[:, None], final_pos, e["final"]), jnp.where(done, buf.col, e["end"]),
-        jnp.where(done, status, e["status"])))
+        jnp.where(done, status, e["status"]), jnp.where(done, jnp.asarray(collided).astype(bool), e["collided"])))
     new_ep = buf.cur_ep + done.astype(jnp.int32)
     nslot = new_ep % C
     # Open the next episode's slot (a no-op rewrite of the current slot for copies still running).
     e = _unpack_ep(table[nslot, n])
     table = table.at[nslot, n].set(_pack_ep(
         new_ep, jnp.where(done[:, None], next_start, e["start"]), e["final"], e["end"],
-        jnp.where(done, RUNNING, e["status"])))
+        jnp.where(done, RUNNING, e["status"]), e["collided"] & ~done))
     return buf.replace(data=data, episode=episode, col=buf.col + 1, table=table, cur_ep=new_ep)
 
 
@@ -179,7 +185,7 @@ def episode_at(buf: Buffer, rows: jax.Array, cols: jax.Array) -> jax.Array:
 def episode_info(buf: Buffer, rows: jax.Array, slots: jax.Array) -> dict[str, jax.Array]:
     """Episode-table entries at (copy rows, slots = episode id % columns): id (-1 = empty), end (the
     episode's last column, absolute count), status (RUNNING / FAILED / SUCCEEDED), all int32 (...);
-    start, final (..., 2) positions."""
+    collided (...) bool (ended in a collision); start, final (..., 2) positions."""
     return _unpack_ep(buf.table[slots, rows])
 
 

@@ -95,9 +95,11 @@ class HerConfig:
 
     strategy: str = "none"  # none | final | future.
     k: int = 1  # Relabelled goals per transition (future); final uses 1.
-    # Fraction of sampled, relabel-eligible transitions that are served relabelled. With k copies
-    # stored per original, the stored-copies scheme corresponds to k / (k + 1).
-    ratio: float = 0.5
+    # Fraction of sampled, relabel-eligible transitions that are served relabelled (`relabel.her_share`).
+    # None = the stored-copies scheme's share, k / (k + 1) with k copies stored per original: 1/2 for
+    # final (the paper's one extra copy), k / (k + 1) for future. Saved configs from before this
+    # default hold `ratio: 0.5`, which is what their `final` runs used.
+    ratio: float | None = None
 
 
 @dataclass
@@ -212,7 +214,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("learner.target_update_every", L.target_update_every >= 0, ">= 0", L.target_update_every)
     _check("her.strategy", cfg.her.strategy in HER_STRATEGIES, f"one of {HER_STRATEGIES}", cfg.her.strategy)
     _check("her.k", cfg.her.k >= 1, ">= 1", cfg.her.k)
-    _check("her.ratio", 0.0 <= cfg.her.ratio <= 1.0, "in [0, 1]", cfg.her.ratio)
+    _check("her.ratio", cfg.her.ratio is None or 0.0 <= cfg.her.ratio <= 1.0, "in [0, 1] or null", cfg.her.ratio)
     _check("her.strategy", not (cfg.env.path_hint and cfg.her.strategy != "none"),
            "'none' with env.path_hint=true (the hint depends on the goal; a relabelled goal has none)", cfg.her.strategy)
     _check("learner.action_prior", L.action_prior in ACTION_PRIORS, f"one of {ACTION_PRIORS}", L.action_prior)

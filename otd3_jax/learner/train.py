@@ -193,7 +193,8 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         k_i, k_h = jax.random.split(key)
         rows, cols = B.sample_indices(buf, k_i, batch_size)
         batch = B.gather(buf, rows, cols)
-        batch = relabel_batch(buf, rows, cols, batch, k_h, her or "none", cfg.her.k, fns, lc.reward_scale)
+        batch = relabel_batch(buf, rows, cols, batch, k_h, her or "none", cfg.her.k, fns, lc.reward_scale,
+                              cfg.her.ratio)
         if lc.override_reward is not None:  # Filtered actions count as the collision they prevented.
             ov = batch["overridden"]
             batch["reward"] = jnp.where(ov, lc.override_reward * lc.reward_scale, batch["reward"])
@@ -302,10 +303,10 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
             start = env.achieved_goal(nxt.obs)
         else:
             final = start = jnp.zeros((N, 2))
-            succeeded = jnp.zeros((N,), bool)
+            succeeded = collided = jnp.zeros((N,), bool)
         overridden = nxt.info.get("overridden", jnp.zeros_like(nxt.done)) > 0.5
         buf = B.insert(ts.buffer, ts.env_state.obs, stored, nxt.reward, next_obs, terminal, done, succeeded,
-                       final, start, overridden)
+                       final, start, overridden, collided)
         ts = ts.replace(buffer=buf, env_state=nxt, key=key, env_steps=ts.env_steps + N,
                         episodes=ts.episodes + jnp.sum(done).astype(jnp.int32))
         # LEARN
