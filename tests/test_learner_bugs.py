@@ -137,3 +137,43 @@ def test_her_ratio_is_the_share_of_eligible_transitions_relabelled():
     # Default (ratio None): final 1/2, future k / (k + 1).
     assert her_share("final", 1, None) == 0.5 and her_share("future", 4, None) == 0.8
     assert her_share("future", 4, 0.3) == 0.3
+
+
+CURRICULUM = ["scenario=train-dynamic2", "curriculum.enabled=true", "curriculum.first=train-static", "chunk_steps=1",
+              "env.num_beams=36", "env.obs_bins=12", "learner.hidden=[16]", "learner.batch_size=16", "buffer_size=512",
+              "learning_starts=100000", "eval_envs=2", "eval_steps=2", "progress=false", "env.safety_filter=false"]
+
+
+def test_curriculum_switch_closes_the_open_episodes():
+    """The switch resets every copy into the second stage's scene, so the buffer's open episodes end
+    there (not reached: relabelled like a time-out with a position of the first scene) and the next
+    transition opens a new episode starting at the reset pose. They used to run on across the switch,
+    mixing both scenes in one episode (its HER goal and d0 from the other scene)."""
+    # A first stage one step long (the legacy episode count at 0: switch after the first step), when
+    # no episode has ended yet; chunk_steps=1 shows the switch's column in either implementation.
+    cfg = parse_overrides(["algo=otd3", "num_envs=8", "curriculum.first_episodes=0", *CURRICULUM])
+    tr = T.make_trainer(cfg)
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    chunk = jax.jit(tr.chunk)
+    switch = None
+    for _ in range(4):
+        ts, _ = chunk(ts)
+        if switch is None and int(ts.stage) == 1:
+            switch = int(ts.buffer.col)  # The first column written in the second stage.
+    assert switch is not None and switch < int(ts.buffer.col) - 2
+    buf = ts.buffer
+    v, table = B.view(buf), B.episode_table(buf)
+    ep = np.asarray(v["episode"])
+    before, after = ep[:, switch - 1], ep[:, switch]
+    assert (before != after).all(), "an episode spans the curriculum switch"
+    n = np.arange(buf.num_envs)
+    C = buf.columns
+    closed = {k: np.asarray(x)[n, before % C] for k, x in table.items()}
+    assert (closed["id"] == before).all() and (closed["status"] != B.RUNNING).all()
+    np.testing.assert_array_equal(closed["end"], switch - 1)
+    opened = {k: np.asarray(x)[n, after % C] for k, x in table.items()}
+    np.testing.assert_allclose(opened["start"], np.asarray(tr.env.achieved_goal(v["obs"][:, switch])))
+    # The first-stage episode's final position is one it reached in the first scene.
+    last = np.asarray(tr.env.achieved_goal(v["next_obs"][:, switch - 1]))
+    pre = np.asarray(tr.env.achieved_goal(v["obs"][:, switch - 1]))
+    np.testing.assert_allclose(closed["final"], np.where(closed["collided"][:, None], pre, last))

@@ -286,6 +286,10 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         a = jnp.where(warm, jax.random.uniform(k_r, mu.shape, minval=-1.0, maxval=1.0), noisy)
         return a, a
 
+    def switch_due(ts: TrainState, episodes: jax.Array) -> jax.Array:
+        """() bool: the curriculum leaves its first stage after this step (`episodes`: ended so far)."""
+        return (ts.stage == 0) & (episodes >= cfg.curriculum.first_episodes)
+
     def env_step(ts: TrainState, _) -> tuple[TrainState, dict]:
         # COLLECT
         key, k_act, k_learn = jax.random.split(ts.key, 3)
@@ -295,20 +299,35 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         trunc = nxt.info.get("truncation", jnp.zeros_like(nxt.done))
         done = nxt.done > 0.5
         terminal = done & (trunc < 0.5)
+        episodes = ts.episodes + jnp.sum(done).astype(jnp.int32)
+        # CURRICULUM: after the step that completes the first stage, every copy restarts in the second
+        # stage's scene. Its open episodes end there like a time-out (stored as done, not terminal: the
+        # learner bootstraps from the true next_obs; HER may relabel them with a position reached in
+        # the first scene, D7), so no buffer episode mixes two scenes (its goal, d0 and final position).
+        nxt_state, stage = nxt, ts.stage
+        if len(stages) > 1:
+            key, k_switch = jax.random.split(key)
+            go = switch_due(ts, episodes)
+            nxt_state = jax.lax.cond(go, lambda s: reset_envs(k_switch, stages[1]), lambda s: s, nxt)
+            done_in_buffer = done | go
+            stage = jnp.where(go, jnp.ones_like(stage), stage)
+        else:
+            done_in_buffer = done
         # STORE (final position for HER: before the collision when the episode ended in one, D7)
         if her:
             collided = (nxt.metrics["static_collisions"] + nxt.metrics["ped_collisions"]) > 0.5
             final = jnp.where(collided[:, None], env.achieved_goal(ts.env_state.obs), env.achieved_goal(next_obs))
             succeeded = nxt.metrics["goals"] > 0.5
-            start = env.achieved_goal(nxt.obs)
+            start = env.achieved_goal(nxt_state.obs)
         else:
             final = start = jnp.zeros((N, 2))
             succeeded = collided = jnp.zeros((N,), bool)
         overridden = nxt.info.get("overridden", jnp.zeros_like(nxt.done)) > 0.5
-        buf = B.insert(ts.buffer, ts.env_state.obs, stored, nxt.reward, next_obs, terminal, done, succeeded,
+        buf = B.insert(ts.buffer, ts.env_state.obs, stored, nxt.reward, next_obs, terminal, done_in_buffer, succeeded,
                        final, start, overridden, collided)
-        ts = ts.replace(buffer=buf, env_state=nxt, key=key, env_steps=ts.env_steps + N,
-                        episodes=ts.episodes + jnp.sum(done).astype(jnp.int32))
+        first_stage = ts.stage == 0
+        ts = ts.replace(buffer=buf, env_state=nxt_state, key=key, env_steps=ts.env_steps + N, episodes=episodes,
+                        stage=stage)
         # LEARN
         ready = (ts.env_steps >= cfg.learning_starts) & (B.size(buf) >= lc.batch_size)
         ts, lm = jax.lax.cond(ready & (lc.updates_per_step > 0), learn, no_learn, ts, k_learn)
@@ -318,24 +337,13 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         m["reward"] = jnp.mean(nxt.reward)
         m["steps"] = jnp.float32(1.0)
         m["transitions"] = jnp.float32(N)
+        # Transitions collected in the curriculum's second stage (the switch step's belong to the first).
+        m["second_stage_transitions"] = jnp.where(first_stage, 0.0, jnp.float32(N))
         return ts, {**m, **lm}
-
-    def advance_curriculum(ts: TrainState) -> TrainState:
-        """Switch every copy to the crowded stage once `first_episodes` episodes have ended."""
-        if len(stages) < 2:
-            return ts
-        go = (ts.stage == 0) & (ts.episodes >= cfg.curriculum.first_episodes)
-
-        def switch(ts):
-            k, key = jax.random.split(ts.key)
-            return ts.replace(env_state=reset_envs(k, stages[1]), key=key, stage=jnp.ones((), jnp.int32))
-
-        return jax.lax.cond(go, switch, lambda ts: ts, ts)
 
     def chunk(ts: TrainState) -> tuple[TrainState, dict]:
         ts, m = jax.lax.scan(env_step, ts, None, length=cfg.chunk_steps)
-        m = {k: jnp.sum(v) for k, v in m.items()}
-        return advance_curriculum(ts), m
+        return ts, {k: jnp.sum(v) for k, v in m.items()}
 
     def evaluate(params, key) -> dict:
         """Deterministic policy, `eval_envs` copies, `eval_steps` steps on the eval scenario."""
