@@ -177,3 +177,50 @@ def test_curriculum_switch_closes_the_open_episodes():
     last = np.asarray(tr.env.achieved_goal(v["next_obs"][:, switch - 1]))
     pre = np.asarray(tr.env.achieved_goal(v["obs"][:, switch - 1]))
     np.testing.assert_allclose(closed["final"], np.where(closed["collided"][:, None], pre, last))
+
+
+def test_training_and_evaluation_keys_are_distinct_named_streams():
+    """make_train draws its training and evaluation keys with fold_in under named tags (T.KEY_TAGS),
+    far from any index a split reaches: under threefry_partitionable split(k, 1)[0] == split(k, 16)[0]
+    and fold_in(k, i) == split(k, n)[i], so keys taken by position from different splits coincide."""
+    assert set(T.KEY_TAGS) >= {"train", "eval"} and len(set(T.KEY_TAGS.values())) == len(T.KEY_TAGS)
+    for seed in range(3):
+        k = jax.random.PRNGKey(seed)
+        tk, ek = np.asarray(T.train_key(k)), np.asarray(T.eval_key(k))
+        assert not np.array_equal(tk, ek)
+        siblings = np.concatenate([np.asarray(jax.random.split(k, n)) for n in (1, 2, 3, 16, 64)])
+        for x in (tk, ek):
+            assert not (siblings == x).all(-1).any()
+        np.testing.assert_array_equal(tk, np.asarray(jax.random.fold_in(k, T.KEY_TAGS["train"])))
+
+
+def test_total_steps_rounds_up_to_whole_chunks_and_says_so():
+    """total_steps is rounded up to whole chunks in one place (T.chunk_plan), and the rounding is
+    spelled out for the run log (T.length_note) instead of being silent."""
+    cfg = parse_overrides([])  # Defaults: 256 copies x 50 steps = 12,800 transitions per chunk.
+    assert T.chunk_plan(cfg) == (47, 601_600) and T.num_chunks(cfg) == 47
+    note = T.length_note(cfg)
+    assert "600000" in note.replace(",", "") and "601600" in note.replace(",", "") and "588800" in note.replace(",", "")
+    exact = parse_overrides(["total_steps=1600000"])
+    assert T.chunk_plan(exact) == (125, 1_600_000) and T.length_note(exact) == ""
+    assert T.chunk_plan(parse_overrides(["total_steps=300", "num_envs=256"])) == (1, 12_800)
+
+
+def test_curriculum_length_is_a_share_of_training_not_of_copies():
+    """The first stage lasts curriculum.first_fraction x total_steps env transitions whatever num_envs
+    (it was an episode count over all copies: about one episode per copy at 4096 copies)."""
+    seen = []
+    for n in (8, 16):
+        cfg = parse_overrides(["algo=td3", f"num_envs={n}", "total_steps=640", "curriculum.first_fraction=0.375",
+                               *CURRICULUM, "chunk_steps=5"])
+        assert cfg.curriculum.first_episodes is None
+        tr = T.make_trainer(cfg)
+        ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+        chunk = jax.jit(tr.chunk)
+        late = 0.0
+        for _ in range(T.num_chunks(cfg)):
+            ts, m = chunk(ts)
+            late += float(m["second_stage_transitions"])
+        assert int(ts.stage) == 1 and int(ts.env_steps) == 640
+        seen.append(640 - late)
+    assert seen == [240, 240]

@@ -380,25 +380,66 @@ def epsilon(env_steps: jax.Array, cfg: TrainConfig) -> jax.Array:
     return jnp.where(env_steps < cfg.learning_starts, 1.0, lc.eps_start + frac * (lc.eps_end - lc.eps_start))
 
 
-def num_chunks(cfg: TrainConfig) -> int:
-    """Chunks needed for total_steps transitions (at least 1)."""
+# Named random streams drawn from one key with `jax.random.fold_in(key, tag)`. Why not positions in a
+# split: with jax_threefry_partitionable (the default since jax 0.5) split(k, 1)[0] == split(k, 16)[0]
+# and fold_in(k, i) == split(k, n)[i], so keys taken by index from different splits of one key
+# coincide. Tags at 2^31 and above lie beyond any index a split can reach in practice (2^31 keys).
+KEY_TAGS = {"train": 2**31 + 1, "eval": 2**31 + 2}
+
+
+def train_key(key: jax.Array) -> jax.Array:
+    """The training stream of `key` (initialisation, collection, updates)."""
+    return jax.random.fold_in(key, KEY_TAGS["train"])
+
+
+def eval_key(key: jax.Array) -> jax.Array:
+    """The evaluation stream of `key`: never equal to `train_key(key)` nor to a split of `key`."""
+    return jax.random.fold_in(key, KEY_TAGS["eval"])
+
+
+def chunk_plan(cfg: TrainConfig) -> tuple[int, int]:
+    """(chunks, transitions) a run of `cfg` really trains: total_steps rounded up to whole chunks.
+
+    A chunk is num_envs x chunk_steps transitions, compiled once, so the run's length is a whole
+    number of chunks: total_steps is rounded *up* (never fewer transitions than asked for), at least
+    one chunk. Not an error: the defaults (600,000 over 256 x 50 = 12,800) and saved runs (2.8 M,
+    3 M) do not divide. `length_note` says it in words for the run's log.
+    """
     per_chunk = cfg.num_envs * cfg.chunk_steps
-    return max(1, -(-cfg.total_steps // per_chunk))
+    chunks = max(1, -(-cfg.total_steps // per_chunk))
+    return chunks, chunks * per_chunk
+
+
+def num_chunks(cfg: TrainConfig) -> int:
+    """Chunks a run trains (`chunk_plan`)."""
+    return chunk_plan(cfg)[0]
+
+
+def length_note(cfg: TrainConfig) -> str:
+    """'' when total_steps is a whole number of chunks, else a line naming the rounding, for the log."""
+    chunks, steps = chunk_plan(cfg)
+    if steps == cfg.total_steps:
+        return ""
+    per_chunk = cfg.num_envs * cfg.chunk_steps
+    lower = f"{steps - per_chunk:,} or " if chunks > 1 else ""
+    return (f"total_steps={cfg.total_steps:,} is not a multiple of num_envs x chunk_steps = {cfg.num_envs} x "
+            f"{cfg.chunk_steps} = {per_chunk:,}: training runs {chunks} chunks = {steps:,} transitions "
+            f"(exact values nearby: {lower}{steps:,})")
 
 
 def make_train(cfg: TrainConfig) -> Callable[[jax.Array], tuple[TrainState, dict, dict]]:
     """`train(key) -> (final TrainState, per-chunk metrics (num_chunks,), final eval metrics)`.
 
-    Pure and jittable; `jax.vmap(train)(keys)` trains several seeds in one compiled program.
+    Pure and jittable; `jax.vmap(train)(keys)` trains several seeds in one compiled program. Training
+    uses `train_key(key)`, the final evaluation `eval_key(key)`.
     """
     tr = make_trainer(cfg)
     n = num_chunks(cfg)
 
     def train(key):
-        k_init, k_eval = jax.random.split(key)
-        ts = tr.init(k_init)
+        ts = tr.init(train_key(key))
         ts, metrics = jax.lax.scan(lambda ts, _: tr.chunk(ts), ts, None, length=n)
-        return ts, metrics, tr.evaluate(ts.params, k_eval)
+        return ts, metrics, tr.evaluate(ts.params, eval_key(key))
 
     return train
 
