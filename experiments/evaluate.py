@@ -5,7 +5,8 @@
     python -m experiments.evaluate run_dir=runs/<run> scenario=my_scene.yaml
 
 Keys: run_dir (a run directory or a policy folder, e.g. `pretrained/otd3`), scenario (eval-1 | eval-2 |
-eval-3 | all | any preset | a YAML path), targets (consecutive targets per copy, 100), copies (16),
+eval-3 | all | any preset | procgen-dev | a YAML path; procgen-test and the test split's evaluation
+seeds are refused: reported numbers come from `python -m experiments.benchmark split=test`), targets (consecutive targets per copy, 100), copies (16),
 seed (evaluation seed, 0), out_dir (default <run_dir>/eval), gif (true: also a GIF per scenario),
 policy (trained, or hint: instead of the trained policy, drive at the path hint's waypoint under the
 run's env options, which need env.path_hint; the planner alone, without learning),
@@ -58,6 +59,10 @@ def parse(argv: list[str]) -> EvalConfig:
         raise ValueError(f"targets={cfg.targets} is invalid: must be >= 1")
     if cfg.copies < 1:
         raise ValueError(f"copies={cfg.copies} is invalid: must be >= 1")
+    from otd3_jax.splits import check_not_test, check_not_test_seed
+
+    check_not_test_seed(cfg.seed)  # The test split runs through experiments.benchmark only (SPEC D11).
+    check_not_test(cfg.scenario, "scenario")
     if cfg.policy not in POLICIES:
         raise ValueError(f"policy={cfg.policy!r} is invalid: must be one of {POLICIES}")
     if cfg.gif and cfg.policy != "trained":
@@ -78,23 +83,32 @@ def scenarios_of(name: str) -> list[str]:
 
 
 def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies: int = 16, seed: int = 0,
-                    log=print, env_overrides: tuple[str, ...] = (), scripted: bool = False) -> dict:
+                    log=print, env_overrides: tuple[str, ...] = (), scripted: bool = False,
+                    seeds: tuple[int, ...] | None = None, list_targets: int = 25) -> dict:
     """Run the protocol for the policy at `path` on each scenario.
 
     `env_overrides`: `env.<option>=<value>` pairs changing the env options the policy trained with.
     `scripted`: run `hint_follower` under those env options instead of the trained policy (one unit).
+    `seeds`: evaluation seeds (default `(seed,)`); their copies are pooled. A layout list
+    (`procgen-dev`, `procgen-test`) runs one copy per layout for `list_targets` targets each.
+    The fixed scenarios share one env; each layout list gets its own (its capacities are larger,
+    and padding changes the draws: an env shared with a list would give eval-1/2/3 other samples).
 
     Returns {scenario: Attempts} with fields (copies, targets), or (seeds, copies, targets) for a
-    multi-seed run, plus "_config" (the run's TrainConfig) and "_env" (the env used).
+    multi-seed run, plus "_config" (the run's TrainConfig) and "_env" (the env of the fixed scenarios,
+    else of the last list).
     """
     import jax
+    import jax.numpy as jnp
 
     from otd3_jax import env as E
-    from otd3_jax.evaluate import check_hint_follower, hint_follower, make_protocol
+    from otd3_jax.env.scenarios import LAYOUT_LISTS
+    from otd3_jax.evaluate import Attempts, check_hint_follower, hint_follower, make_protocol
     from otd3_jax.learner.config import env_kwargs, merge_overrides, validate
     from otd3_jax.learner.run import enable_compilation_cache, load_policy, policy_config
 
     enable_compilation_cache()
+    seeds = (seed,) if seeds is None else tuple(seeds)
     cfg = trained_cfg = policy_config(path)
     if env_overrides:  # Checked before anything loads or compiles.
         cfg = validate(merge_overrides(cfg, list(env_overrides), what="env option"))
@@ -105,20 +119,29 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
             raise ValueError(f"{sorted(changed)}: these change the observation or action the policy was trained on")
     if scripted:  # Before make: building the env already runs (and compiles) array code.
         check_hint_follower(cfg.env.path_hint, cfg.env.action_mode)
-    env = E.make(scenarios[0], share_with=tuple(scenarios), **env_kwargs(cfg))
-    if scripted:
-        params, policy = None, hint_follower(env)
-    else:
-        params, _, policy = load_policy(path)
-    protocol = make_protocol(env, policy, targets=targets, copies=copies)
-    if cfg.num_seeds > 1 and not scripted:  # Same evaluation key for every seed: common random numbers.
-        protocol = jax.jit(jax.vmap(protocol, in_axes=(0, None, None)))
-    out: dict = {"_config": cfg, "_env": env}
-    for name in scenarios:
-        data = env.scenario_data(name)
-        t0 = time.perf_counter()
-        out[name] = jax.device_get(protocol(params, jax.random.PRNGKey(seed), data))
-        log(f"{name}: {copies} copies x {targets} targets in {time.perf_counter() - t0:.1f}s")
+    fixed = [n for n in scenarios if n not in LAYOUT_LISTS]
+    groups = ([fixed] if fixed else []) + [[n] for n in scenarios if n in LAYOUT_LISTS]
+    params, _, trained = (None, None, None) if scripted else load_policy(path)
+    out: dict = {"_config": cfg}
+    for group in groups:
+        env = E.make(group[0], share_with=tuple(group), **env_kwargs(cfg))
+        out["_env"] = out.get("_env", env)
+        policy = hint_follower(env) if scripted else trained  # The network does not depend on the env.
+        for name in group:
+            listed = name in LAYOUT_LISTS
+            n_copies = len(env.scenario_layouts(name)) if listed else copies
+            n_targets = list_targets if listed else targets
+            data = env.scenario_batch(name, n_copies) if listed else env.scenario_data(name)
+            # Every evaluation seed in one call (a step of few copies costs about as much as of many).
+            protocol = jax.vmap(make_protocol(env, policy, targets=n_targets, copies=n_copies), in_axes=(None, 0, None))
+            if cfg.num_seeds > 1 and not scripted:  # Same evaluation keys for every seed: common random numbers.
+                protocol = jax.vmap(protocol, in_axes=(0, None, None))
+            t0 = time.perf_counter()
+            keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+            runs = jax.device_get(jax.jit(protocol)(params, keys, data))  # (..., eval seeds, copies, targets)
+            out[name] = Attempts(*(x.reshape(*x.shape[:-3], -1, x.shape[-1]) for x in runs))  # Pool the copies.
+            log(f"{name}: {n_copies} copies x {n_targets} targets x {len(seeds)} evaluation seed(s) "
+                f"in {time.perf_counter() - t0:.1f}s")
     return out
 
 

@@ -1,6 +1,10 @@
 """Pictures of every scenario preset: one PNG each, plus a short GIF of a scripted goal-seeker.
 
     python -m experiments.render_scenarios --out docs/scenarios
+    python -m experiments.render_scenarios --out docs/scenarios --procgen 12
+
+`--procgen N`: instead, a contact sheet of N procedural layouts as training draws them
+(`<out>/procgen.png`; training draws, so that no one looks at the procgen-test layouts).
 
 For each preset in `otd3_jax.env.scenarios.PRESETS`: reset one env copy with a fixed seed, take
 `--steps` noisy goal-seeking actions (so pedestrians move and there is a short trail) and save
@@ -39,7 +43,18 @@ def main() -> None:
     ap.add_argument("--gif-scenario", default="train-crowded")
     ap.add_argument("--gif-frames", type=int, default=60)
     ap.add_argument("--fps", type=int, default=8)
+    ap.add_argument("--procgen", type=int, default=0, help="only a contact sheet of this many procgen layouts")
     args = ap.parse_args()
+    if args.procgen:
+        from otd3_jax.env import procgen
+        from otd3_jax.figures import layout_sheet
+
+        if args.procgen < 1:
+            ap.error(f"--procgen {args.procgen}: must be >= 1")
+        # Training draws: odd seeds (procgen.training_seed), never a listed layout's.
+        specs = [procgen.layout_spec(f"procgen draw {i}", 2 * (args.seed * 1000 + i) + 1) for i in range(args.procgen)]
+        print(f"wrote {layout_sheet(specs, os.path.join(args.out, 'procgen.png'))}")
+        return
     if args.steps < 0 or args.gif_frames < 1:
         ap.error("--steps must be >= 0 and --gif-frames >= 1")
 

@@ -80,7 +80,8 @@ def make_protocol(env, policy: Callable, targets: int = 100, copies: int = 16,
     """The jitted protocol `(params, key, scenario) -> Attempts` for one of our envs.
 
     Args:
-      env: an `otd3_jax.env.NavEnv`; `scenario` is a `ScenarioData` that fits its capacities.
+      env: an `otd3_jax.env.NavEnv`; `scenario` is a `ScenarioData` that fits its capacities, shared
+        by every copy, or per copy (leading axis `copies`, `env.scenario_batch`).
       policy: `policy(params, obs (copies, D)) -> action (copies, A)`, deterministic.
       targets: consecutive targets per copy; copies: env copies (independent robots).
       max_steps: step budget (default: enough for every attempt to time out, so every attempt ends).
@@ -102,7 +103,11 @@ def make_protocol(env, policy: Callable, targets: int = 100, copies: int = 16,
         return Attempts(*(jnp.where(hot, v[:, None].astype(r.dtype), r) for r, v in zip(rec, values)))
 
     def protocol(params, key: jax.Array, scenario) -> Attempts:
-        st = jax.vmap(lambda k: env.reset_with(k, scenario))(jax.random.split(key, copies))
+        keys = jax.random.split(key, copies)
+        if scenario.num_peds.ndim:  # Per-copy data (copies, ...), e.g. env.scenario_batch of a layout list.
+            st = jax.vmap(env.reset_with)(keys, scenario)
+        else:
+            st = jax.vmap(lambda k: env.reset_with(k, scenario))(keys)
         acc = jnp.zeros((copies, 5), jnp.float32)  # actions, path, |dv|, |dw|, wheel travel.
         rec = Attempts(zi - 1, zi, zf, zf, zf, zf, zf)
         carry = (st, acc, rec, jnp.zeros(copies, jnp.int32), jnp.zeros((), jnp.int32))

@@ -598,3 +598,29 @@ def policy_gifs(runs: dict[str, str], scenarios: list[str], out_dir: str, seed: 
 
 __all__ = ["label_colors", "training_curves", "comparison_bars", "trajectories", "paths_and_profiles",
            "policy_gifs"]
+
+
+# ---------------------------------------------------------------------------------- layouts
+def layout_sheet(specs: Sequence, path: str, cols: int = 4) -> str:
+    """A contact sheet of fixed layouts (`ScenarioSpec`s): walls, discs, boxes, and the pedestrian
+    count, model and speed range in each title. Returns the path written."""
+    from matplotlib.patches import Circle, Rectangle
+
+    rows = -(-len(specs) // cols)
+    fig = _figure((2.6 * cols, 2.8 * rows))
+    for i, s in enumerate(specs):
+        ax = fig.add_subplot(rows, cols, i + 1)
+        for x0, y0, x1, y1 in s.walls:
+            ax.plot([x0, x1], [y0, y1], color="0.15", lw=2.0, solid_capstyle="butt")
+        for x, y, r in s.discs:
+            ax.add_patch(Circle((x, y), r, color="0.45"))
+        for cx, cy, w, h in s.boxes:
+            ax.add_patch(Rectangle((cx - w / 2, cy - h / 2), w, h, color="0.45"))
+        model = "social force" if s.ped_model == "social_force" else "random walk"
+        ax.set_title(f"{s.name}\n{s.num_peds} ped., {model}, {s.ped_speed[0]:.2f}-{s.ped_speed[1]:.2f} m/s",
+                     fontsize=7)
+        ax.set_xlim(-0.1, s.arena[0] + 0.1)
+        ax.set_ylim(-0.1, s.arena[1] + 0.1)
+        ax.set_aspect("equal")
+        ax.set_axis_off()
+    return _save(fig, path)

@@ -7,7 +7,7 @@ import dataclasses
 from otd3_jax.env import kinematics, lidar, observation, pedestrians, reward, scenarios, scene
 from otd3_jax.env.env import METRIC_KEYS, NavEnv, sample_goal, sample_pose, step_batch
 from otd3_jax.env.lidar import scan
-from otd3_jax.env.scenarios import PRESETS, ScenarioSpec, get_spec
+from otd3_jax.env.scenarios import PRESETS, SCENARIO_NAMES, ScenarioSpec, get_spec, get_specs
 from otd3_jax.env.scene import make_scene
 from otd3_jax.env.types import EnvParams, EnvState, Pedestrians, RewardCoefs, ScenarioData, Scene
 
@@ -24,9 +24,11 @@ def make(
     """Build the env for a preset name, a YAML path or a `ScenarioSpec`.
 
     Args:
-      name_or_path: one of `PRESETS` or a `.yaml` scenario file (format in `scenarios`).
+      name_or_path: one of `SCENARIO_NAMES` or a `.yaml` scenario file (format in `scenarios`); a
+        layout list (`procgen-dev`, `procgen-test`) resets into its first layout and fits them all.
       share_with: scenarios whose data must fit this env's padded capacities, so that swapping
-        scenario data (curriculum, evaluation) never recompiles. Default: all presets (plus this one).
+        scenario data (curriculum, evaluation) never recompiles. Default: all presets (plus this one;
+        not the procgen ones, whose capacities make every step dearer).
       **overrides: any `EnvParams` field (e.g. `num_beams=36`, `safety_filter=True`), a scenario
         field (`randomize`, `num_peds`, `ped_speed`, `ped_heading_noise`, `arena`) or a reward
         coefficient prefixed with `reward_` (e.g. `reward_goal_bonus=100.0`).
@@ -46,8 +48,11 @@ def make(
     if scen_over:
         scen_over = {k: (tuple(v) if isinstance(v, list) else v) for k, v in scen_over.items()}
         spec = dataclasses.replace(spec, **scen_over)
-    others = [get_spec(s) for s in (PRESETS if share_with is None else share_with)]
-    caps = scenarios.capacities([spec, *others])
+    own = get_specs(name_or_path) if isinstance(name_or_path, str) else ()
+    others = [o for s in (PRESETS if share_with is None else share_with) for o in get_specs(s)]
+    caps = scenarios.capacities([spec, *own, *others])
+    overrides.setdefault("ped_model", caps.pop("ped_model"))
+    overrides.setdefault("procgen_layouts", caps.pop("procgen_layouts"))
     randomize = caps.pop("randomize_layouts")
     overrides.setdefault("randomize_layouts", randomize)
     if randomize and not overrides["randomize_layouts"]:
@@ -56,7 +61,6 @@ def make(
         if k in overrides and overrides[k] < v:
             raise ValueError(f"{k}={overrides[k]} is too small for the scenarios: need >= {v}")
         overrides.setdefault(k, v)
-    overrides.setdefault("ped_model", spec.ped_model)
     params = EnvParams(**overrides)
     scenarios.check_feasible(spec, params)
     import jax.numpy as jnp  # Local: keep module import light.
@@ -67,6 +71,6 @@ def make(
 
 __all__ = [
     "make", "NavEnv", "EnvParams", "EnvState", "Pedestrians", "RewardCoefs", "ScenarioData", "Scene",
-    "ScenarioSpec", "PRESETS", "METRIC_KEYS", "make_scene", "scan", "sample_goal", "sample_pose", "step_batch",
+    "ScenarioSpec", "PRESETS", "SCENARIO_NAMES", "get_specs", "METRIC_KEYS", "make_scene", "scan", "sample_goal", "sample_pose", "step_batch",
     "kinematics", "lidar", "observation", "pedestrians", "reward", "scenarios", "scene",
 ]

@@ -39,7 +39,7 @@ from otd3_jax._quiet import Env, State
 
 from otd3_jax.env import kinematics, lidar, observation, pedestrians, planner
 from otd3_jax.env.reward import reward as compute_reward
-from otd3_jax.env.scenarios import ScenarioSpec, get_spec, sample_scene, to_data
+from otd3_jax.env.scenarios import ScenarioSpec, draw_layout, get_spec, get_specs, to_data
 from otd3_jax.env.scene import (FAR, inside_bounds, materialize, ped_clearance, ped_clearance_ahead, ped_clearance_xy,
                                 pick_best, static_clearance, static_clearance_xy)
 from otd3_jax.env.types import EnvParams, EnvState, RewardCoefs, ScenarioData, Scene
@@ -126,6 +126,16 @@ class NavEnv(Env):
         `reset_with` (curriculum stages, evaluation) without recompiling. ValueError if it does not fit."""
         return to_data(name if isinstance(name, ScenarioSpec) else get_spec(name), self.params)
 
+    def scenario_layouts(self, name: str) -> list[ScenarioData]:
+        """Data of every layout of a scenario name (one, or a layout list's 32 / 64) in this env's shapes."""
+        return [to_data(s, self.params) for s in get_specs(name)]
+
+    def scenario_batch(self, names: list[str] | str, n: int) -> ScenarioData:
+        """Per-copy data (n, ...) for the layouts of `names` (a name or a list): copy i in layout i mod count."""
+        datas = [d for name in ([names] if isinstance(names, str) else names) for d in self.scenario_layouts(name)]
+        idx = np.arange(n) % len(datas)
+        return jax.tree.map(lambda *xs: jnp.stack(xs)[idx], *datas)
+
     # ------------------------------------------------------------------ brax Env interface
     @property
     def observation_size(self) -> int:
@@ -210,7 +220,7 @@ class NavEnv(Env):
             moving = ~(hit_static | hit_ped)
             new_pose = jnp.where(moving, kinematics.integrate(pose, body, sub_dt), pose)
             new_peds, blk = pedestrians.move(peds, v_pref, es.scene, new_pose[:2], p.robot_radius, p.ped_radius,
-                                             sub_dt, p.ped_model)
+                                             sub_dt, p.ped_model, es.scenario.ped_model)
             hs = (static_clearance(es.scene, new_pose[:2]) < p.robot_radius) | ~inside_bounds(
                 es.scene, new_pose[:2], p.robot_radius)
             hp = ped_clearance(new_peds, new_pose[:2], p.ped_radius) < p.robot_radius
@@ -385,7 +395,7 @@ class NavEnv(Env):
         key_state = key
         k_scene, k_peds, k_pose, k_goal, k_noise = fastrand.split(seed, 5)
         p = self.params
-        scene = sample_scene(k_scene, scenario, p.randomize_layouts)
+        scene, scenario = draw_layout(k_scene, scenario, p.randomize_layouts, p.procgen_layouts)
         peds = pedestrians.init(k_peds, scene, scenario, p.max_peds, p.ped_radius)
         pose = sample_pose(k_pose, scene, peds, p)
         goal = sample_goal(k_goal, scene, pose[:2], p)

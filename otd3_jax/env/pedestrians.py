@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from otd3_jax.env import fastrand
 
 from otd3_jax.env.scene import _static_clearance_xy, materialize, pick_best, static_clearance_xy
-from otd3_jax.env.types import Pedestrians, Scene, ScenarioData
+from otd3_jax.env.types import PED_MODELS, Pedestrians, Scene, ScenarioData
 
 WAYPOINT_REACHED = 0.3  # m
 # Social-force constants (Helbing & Molnár 1995, as used by common crowd simulators).
@@ -106,20 +106,22 @@ def _static_repulsion(scene: Scene, p: jax.Array, ped_radius: float) -> jax.Arra
 
 
 def move(peds: Pedestrians, v_pref: jax.Array, scene: Scene, robot_pos: jax.Array, robot_radius: float,
-         ped_radius: float, dt: float, model: str) -> tuple[Pedestrians, jax.Array]:
+         ped_radius: float, dt: float, model: str, which: jax.Array | None = None) -> tuple[Pedestrians, jax.Array]:
     """Advance pedestrians by one physics substep `dt`.
 
     Args:
       peds: current pedestrians (max_peds rows).
       v_pref: (max_peds, 2) preferred velocities for this action step.
       robot_pos: (2,) robot position (only the social-force model reacts to it).
+      model: the compiled model (`EnvParams.ped_model`); "mixed" computes both and keeps the one of
+        `which` (() int32 index into PED_MODELS, the scenario's own model).
     Returns:
       (pedestrians after dt, blocked (max_peds,) bool: the move would have entered geometry or left
       the arena, so the pedestrian stayed put).
     """
     if model == "random_walk":
         vel = v_pref
-    else:  # social_force
+    else:  # social_force, or both ("mixed")
         diff = peds.pos[:, None, :] - peds.pos[None, :, :]  # (P, P, 2) from j to i.
         dist = jnp.linalg.norm(diff + jnp.eye(peds.pos.shape[0])[..., None], axis=-1)
         pair = peds.mask[:, None] & peds.mask[None, :] & ~jnp.eye(peds.pos.shape[0], dtype=bool)
@@ -133,6 +135,8 @@ def move(peds: Pedestrians, v_pref: jax.Array, scene: Scene, robot_pos: jax.Arra
         speed = jnp.linalg.norm(vel, axis=-1, keepdims=True)
         vmax = 1.3 * peds.pref_speed[:, None]
         vel = vel * jnp.minimum(1.0, vmax / jnp.maximum(speed, 1e-6))
+        if model == "mixed":
+            vel = jnp.where(which == PED_MODELS.index("random_walk"), v_pref, vel)
     new_pos = peds.pos + vel * dt
 
     def free_moves():  # One pedestrian at a time: vectorises over copies (see preferred_velocity).

@@ -5,6 +5,12 @@ bad input fails before anything compiles. `to_data` turns it into a `ScenarioDat
 the env's capacities; `sample_scene` draws one scene from it under jit (fixed layout, or disc and box
 centres redrawn at every respawn when `randomize`).
 
+Procedural layouts (`otd3_jax.env.procgen`): `procgen` draws a new layout at every respawn
+(training); `procgen-dev` (32) and `procgen-test` (64) are fixed lists of generated layouts, for
+choosing and for reporting only (SPEC D11). `get_specs` gives every layout of a name; a list spreads
+over env copies (copy i in layout i mod count). They are not in `PRESETS` (the default set an env is
+padded for), because their capacities (11 walls, 3 boxes, 10 pedestrians) make every step dearer.
+
 YAML format (every key optional except `arena`):
 
     arena: [8.0, 8.0]                  # width, height (m); walls are added around it
@@ -30,12 +36,14 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from otd3_jax.env import fastrand
 import numpy as np
 import yaml
 
+from otd3_jax.env import fastrand, procgen
 from otd3_jax.env.scene import arena_walls, box_segments, make_scene, pick_best
 from otd3_jax.env.types import PED_MODELS, EnvParams, ScenarioData, Scene
+
+PROCGEN = "procgen"
 
 Seq = tuple[tuple[float, ...], ...]
 
@@ -55,6 +63,7 @@ class ScenarioSpec:
     ped_speed: tuple[float, float] = (0.2, 0.6)
     ped_waypoint_time: tuple[float, float] = (4.0, 12.0)
     ped_heading_noise: float = 0.3
+    procedural: bool = False  # A new procgen layout at every respawn; geometry and pedestrian fields unused.
 
     def __post_init__(self) -> None:
         w, h = self.arena
@@ -83,6 +92,11 @@ class ScenarioSpec:
             raise ValueError(f"scenario {self.name!r}: waypoint_time {self.ped_waypoint_time!r}: need 0 < min <= max")
         if self.ped_heading_noise < 0:
             raise ValueError(f"scenario {self.name!r}: heading_noise {self.ped_heading_noise} must be >= 0")
+
+    @property
+    def ped_models(self) -> tuple[str, ...]:
+        """The pedestrian models this scenario may use."""
+        return PED_MODELS if self.procedural else (self.ped_model,)
 
     @property
     def walls(self) -> list[tuple[float, float, float, float]]:
@@ -169,7 +183,15 @@ def load_yaml(path: str) -> ScenarioSpec:
     count = peds.get("count", 0)
     if not isinstance(count, int):
         raise ValueError(f"scenario file {path}: pedestrians.count={count!r} must be an integer")
-    pair = lambda k, d: tuple(float(v) for v in peds.get(k, d))  # noqa: E731
+    def pair(k, default):
+        v = peds.get(k, default)
+        if not (isinstance(v, list | tuple) and len(v) == 2 and all(isinstance(x, int | float) for x in v)):
+            raise ValueError(f"scenario file {path}: pedestrians.{k}={v!r} must be [min, max], two numbers")
+        return float(v[0]), float(v[1])
+
+    noise = peds.get("heading_noise", 0.3)
+    if not isinstance(noise, int | float):
+        raise ValueError(f"scenario file {path}: pedestrians.heading_noise={noise!r} must be a number")
     return ScenarioSpec(
         name=str(raw.get("name", os.path.basename(path))),
         arena=(float(arena[0]), float(arena[1])),
@@ -181,31 +203,52 @@ def load_yaml(path: str) -> ScenarioSpec:
         ped_model=str(peds.get("model", "random_walk")),
         ped_speed=pair("speed", (0.2, 0.6)),
         ped_waypoint_time=pair("waypoint_time", (4.0, 12.0)),
-        ped_heading_noise=float(peds.get("heading_noise", 0.3)),
+        ped_heading_noise=float(noise),
     )
 
 
+PROCGEN_SPEC = ScenarioSpec(PROCGEN, num_peds=procgen.MAX_PEDS, procedural=True)
+LAYOUT_LISTS = tuple(procgen.LIST_SEEDS)  # procgen-dev, procgen-test
+SCENARIO_NAMES = (*PRESETS, PROCGEN, *LAYOUT_LISTS)  # Every name `get_specs` knows.
+
+
+def get_specs(name_or_path: str) -> tuple[ScenarioSpec, ...]:
+    """Every layout of a scenario name: one for a preset, `procgen` or a YAML path; the list for
+    `procgen-dev` / `procgen-test`."""
+    if name_or_path in LAYOUT_LISTS:
+        return procgen.listed_specs(name_or_path)
+    return (get_spec(name_or_path),)
+
+
 def get_spec(name_or_path: str) -> ScenarioSpec:
-    """A preset by name, or a YAML file by path."""
+    """A preset by name (`procgen` included; a layout list gives its first layout), or a YAML file by path."""
     if name_or_path in PRESETS:
         return PRESETS[name_or_path]
+    if name_or_path == PROCGEN:
+        return PROCGEN_SPEC
+    if name_or_path in LAYOUT_LISTS:
+        return procgen.listed_specs(name_or_path)[0]
     if name_or_path.endswith((".yaml", ".yml")):
         if not os.path.isfile(name_or_path):
             raise ValueError(f"scenario file {name_or_path!r} does not exist")
         return load_yaml(name_or_path)
-    raise ValueError(f"unknown scenario {name_or_path!r}: expected one of {sorted(PRESETS)} or a .yaml path")
+    raise ValueError(f"unknown scenario {name_or_path!r}: expected one of {list(SCENARIO_NAMES)} or a .yaml path")
 
 
 def capacities(specs: list[ScenarioSpec]) -> dict[str, int]:
     """Padded sizes that fit every given scenario (so they share one compiled program)."""
-    max_walls = max(4 + len(s.segments) for s in specs)
-    max_boxes = max(len(s.boxes) for s in specs)
+    proc = any(s.procedural for s in specs)
+    max_walls = max(4 + (procgen.MAX_INTERIOR if s.procedural else len(s.segments)) for s in specs)
+    max_boxes = max(procgen.MAX_BOXES if s.procedural else len(s.boxes) for s in specs)
+    models = {m for s in specs for m in s.ped_models}
     return dict(
         max_segments=max_walls + 4 * max_boxes,
-        max_circles=max(max(1, len(s.discs)) for s in specs),
+        max_circles=max(procgen.MAX_DISCS if s.procedural else max(1, len(s.discs)) for s in specs),
         max_boxes=max_boxes,
         max_peds=max(s.num_peds for s in specs),
         randomize_layouts=any(s.randomize for s in specs),
+        procgen_layouts=proc,
+        ped_model=models.pop() if len(models) == 1 else "mixed",
     )
 
 
@@ -213,6 +256,8 @@ def check_feasible(spec: ScenarioSpec, params: EnvParams) -> None:
     """Eager checks that goals, spawns and pedestrians can be placed; ValueError otherwise."""
     if spec.num_peds > params.max_peds:
         raise ValueError(f"scenario {spec.name!r}: {spec.num_peds} pedestrians exceed max_peds={params.max_peds}")
+    if spec.procedural:
+        return  # Feasible by construction (`procgen`); its capacities are checked by `to_data`.
     scene = spec.scene()
     w, h = spec.arena
     xs, ys = np.meshgrid(np.linspace(0, w, 41), np.linspace(0, h, 41))
@@ -238,7 +283,19 @@ def check_feasible(spec: ScenarioSpec, params: EnvParams) -> None:
 
 
 def to_data(spec: ScenarioSpec, params: EnvParams) -> ScenarioData:
-    """Pad a spec to the env's capacities."""
+    """Pad a spec to the env's capacities.
+
+    Raises:
+      ValueError: the spec does not fit the env's capacities, or walks by a model the env does not compile.
+    """
+    if params.ped_model not in (spec.ped_model, "mixed") or (spec.procedural and params.ped_model != "mixed"):
+        raise ValueError(f"scenario {spec.name!r}: pedestrian model(s) {list(spec.ped_models)} are not compiled in "
+                         f"this env (ped_model={params.ped_model!r}); build it with share_with including this scenario")
+    if spec.procedural and not (params.procgen_layouts and params.max_circles >= procgen.MAX_DISCS
+                                and params.max_boxes >= procgen.MAX_BOXES and params.max_peds >= procgen.MAX_PEDS
+                                and params.max_segments - 4 * params.max_boxes >= 4 + procgen.MAX_INTERIOR):
+        raise ValueError(f"scenario {spec.name!r} is procedural: build the env with share_with including "
+                         f"{PROCGEN!r} (procgen_layouts=True and its capacities)")
     walls = spec.walls
     max_boxes = params.max_boxes
     n_fixed = params.max_segments - 4 * max_boxes
@@ -270,6 +327,8 @@ def to_data(spec: ScenarioSpec, params: EnvParams) -> ScenarioData:
         ped_speed=jnp.asarray(spec.ped_speed, jnp.float32),
         ped_waypoint_time=jnp.asarray(spec.ped_waypoint_time, jnp.float32),
         ped_heading_noise=jnp.asarray(spec.ped_heading_noise, jnp.float32),
+        ped_model=jnp.asarray(PED_MODELS.index(spec.ped_model), jnp.int32),
+        procedural=jnp.asarray(spec.procedural),
     )
 
 
@@ -320,6 +379,31 @@ def _symmetry(key, walls: jax.Array, bounds: jax.Array) -> jax.Array:
     flip = jnp.stack([u[0] < 0.5, u[1] < 0.5])
     xy = jnp.where(flip, hi - rel, lo + rel)
     return jnp.concatenate([walls[:4], xy.reshape(-1, 4)])
+
+
+def _procedural(key: jax.Array, data: ScenarioData) -> ScenarioData:
+    """data with a `procgen` layout drawn from key in place of its geometry and pedestrian settings."""
+    g = procgen.generate(procgen.training_seed(fastrand.split(key, 3)[2]), data.bounds)
+    n_walls, n_discs, n_boxes = data.walls.shape[0], data.discs.shape[0], data.boxes.shape[0]
+    pad = lambda a, n, fill: jnp.concatenate([a, jnp.broadcast_to(jnp.asarray(fill, a.dtype), (n - a.shape[0], *a.shape[1:]))])  # noqa: E731
+    walls = pad(jnp.concatenate([data.walls[:4], g["interior"]]), n_walls, 0.0)
+    wall_mask = pad(jnp.concatenate([data.wall_mask[:4], g["interior_mask"]]), n_walls, False)
+    return data.replace(
+        walls=walls, wall_mask=wall_mask, discs=pad(g["discs"], n_discs, 1.0), disc_mask=pad(g["disc_mask"], n_discs, False),
+        boxes=pad(g["boxes"], n_boxes, 1.0), box_mask=pad(g["box_mask"], n_boxes, False), num_peds=g["num_peds"],
+        ped_speed=g["ped_speed"], ped_model=g["ped_model"])
+
+
+def draw_layout(key: jax.Array, data: ScenarioData, randomize_layouts: bool = True,
+                procgen_layouts: bool = False) -> tuple[Scene, ScenarioData]:
+    """(scene, the episode's scenario data) for a respawn: `sample_scene`'s scene; a procedural
+    scenario first draws a new layout (and its pedestrian count, speeds and model) into the data.
+
+    `procgen_layouts` (static) compiles the generator at all; without it `data.procedural` is ignored.
+    """
+    if procgen_layouts:
+        data = jax.tree.map(lambda a, b: jnp.where(data.procedural, a, b), _procedural(key, data), data)
+    return sample_scene(key, data, randomize_layouts), data
 
 
 def sample_scene(key: jax.Array, data: ScenarioData, randomize_layouts: bool = True) -> Scene:

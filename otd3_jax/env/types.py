@@ -16,6 +16,8 @@ from flax import struct
 
 ACTION_MODES = ("omni", "unicycle")
 PED_MODELS = ("random_walk", "social_force")
+# EnvParams.ped_model "mixed": both models compiled, each env copy walks by its ScenarioData.ped_model.
+PED_MODEL_CHOICES = (*PED_MODELS, "mixed")
 SAFETY_FALLBACKS = ("stop", "evade")
 
 
@@ -70,7 +72,7 @@ class EnvParams:
     # PATH_MARGIN, cells nearer geometry cost more and a line must keep the clearance its ends have (up
     # to this), so the route runs through the middle of gaps instead of grazing corners (`planner`).
     path_clearance: float = 0.0
-    # Pedestrians (D9).
+    # Pedestrians (D9): the model(s) compiled; "mixed" when the env's scenarios use both.
     ped_model: str = "random_walk"
     ped_radius: float = 0.25
     # Padded capacities (D10): scenes with fewer objects are masked.
@@ -80,6 +82,8 @@ class EnvParams:
     max_peds: int = 6
     # Compile the layout-randomisation path (needed when any scenario used with this env randomises).
     randomize_layouts: bool = True
+    # Compile the procedural-layout generator (`procgen`; needed when a scenario of this env is procedural).
+    procgen_layouts: bool = False
     # Sampling.
     spawn_tries: int = 16
 
@@ -127,8 +131,8 @@ class EnvParams:
         if self.safety_horizon > 1 and self.safety_fallback != "evade":
             raise ValueError(f"EnvParams.safety_horizon={self.safety_horizon} needs safety_fallback='evade' "
                              f"(got {self.safety_fallback!r}); 'stop' checks the next pose only")
-        if self.ped_model not in PED_MODELS:
-            raise ValueError(f"EnvParams.ped_model={self.ped_model!r}: must be one of {PED_MODELS}")
+        if self.ped_model not in PED_MODEL_CHOICES:
+            raise ValueError(f"EnvParams.ped_model={self.ped_model!r}: must be one of {PED_MODEL_CHOICES}")
         if self.obs_bins and self.num_beams % self.obs_bins:
             raise ValueError(
                 f"EnvParams.obs_bins={self.obs_bins} must divide num_beams={self.num_beams} (or be 0)"
@@ -212,6 +216,8 @@ class ScenarioData:
     ped_speed: jax.Array  # (2,) min, max preferred speed (m/s).
     ped_waypoint_time: jax.Array  # (2,) min, max seconds before a new waypoint.
     ped_heading_noise: jax.Array  # () std of heading noise (rad / sqrt(s)).
+    ped_model: jax.Array  # () int32 index into PED_MODELS: how this scenario's pedestrians walk.
+    procedural: jax.Array  # () bool: draw a new `procgen` layout (geometry and pedestrians) at every respawn.
 
 
 @struct.dataclass

@@ -1,0 +1,108 @@
+"""The held-out benchmark: one policy on a whole split (SPEC D11), one table.
+
+    python -m experiments.benchmark run_dir=pretrained/otd3 split=dev
+    python -m experiments.benchmark run_dir=pretrained/otd3-path-ahead split=test
+    python -m experiments.benchmark run_dir=pretrained/otd3-path-ahead split=test policy=hint
+
+Keys: run_dir (a run directory or a policy folder), split (dev | test, see `otd3_jax.splits`),
+policy (trained, or hint: the planner alone, driving at the path hint's waypoint under the run's env
+options), targets and copies (per fixed scenario and evaluation seed: 100 and 16), list_targets
+(targets per layout of a layout list and evaluation seed: 25), out_dir (default
+eval/<policy folder>/benchmark-<split>[-hint]).
+
+dev: evaluation seed 0 on eval-1/2/3 and the 32 procgen-dev layouts — for choosing.
+test: three held-out evaluation seeds on eval-1/2/3 and the 64 procgen-test layouts — for reporting.
+Writes <out_dir>/table.md, table.csv (a row per scenario, mean ± 95 % interval over training seeds,
+else over copies) and summary.json, and prints the table.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from dataclasses import dataclass
+
+from experiments import command_args
+
+
+@dataclass
+class BenchmarkConfig:
+    run_dir: str = ""
+    split: str = "dev"
+    policy: str = "trained"  # trained | hint
+    targets: int = 100
+    copies: int = 16
+    list_targets: int = 25
+    out_dir: str = ""
+
+
+def parse(argv: list[str]) -> BenchmarkConfig:
+    """BenchmarkConfig from `key=value` arguments; ValueError names a bad key or value."""
+    from otd3_jax.learner.config import merge_overrides
+    from otd3_jax.splits import SPLITS
+
+    cfg = merge_overrides(BenchmarkConfig, argv, what="argument")
+    if not cfg.run_dir:
+        raise ValueError("run_dir= is required (a run directory or a policy folder such as pretrained/otd3)")
+    if not os.path.exists(cfg.run_dir):
+        raise ValueError(f"run_dir={cfg.run_dir!r} does not exist")
+    if cfg.split not in SPLITS:
+        raise ValueError(f"split={cfg.split!r} is invalid: must be one of {sorted(SPLITS)}")
+    if cfg.policy not in ("trained", "hint"):
+        raise ValueError(f"policy={cfg.policy!r} is invalid: must be 'trained' or 'hint'")
+    for k in ("targets", "copies", "list_targets"):
+        if getattr(cfg, k) < 1:
+            raise ValueError(f"{k}={getattr(cfg, k)} is invalid: must be >= 1")
+    return cfg
+
+
+def default_out_dir(cfg: BenchmarkConfig) -> str:
+    """eval/<policy folder>/benchmark-<split>[-hint]: never inside the policy folder (pretrained/ stays clean)."""
+    name = os.path.basename(os.path.normpath(cfg.run_dir))
+    return os.path.join("eval", name, f"benchmark-{cfg.split}" + ("-hint" if cfg.policy == "hint" else ""))
+
+
+def run(cfg: BenchmarkConfig, log=print) -> dict:
+    """Evaluate and write the tables; returns {scenario: {metric: (mean, half-width)}}."""
+    from experiments.evaluate import evaluate_policy
+    from otd3_jax.evaluate import summarize, write_tables
+    from otd3_jax.splits import SPLITS
+
+    split = SPLITS[cfg.split]
+    res = evaluate_policy(cfg.run_dir, list(split.scenarios), cfg.targets, cfg.copies, seeds=split.seeds,
+                          scripted=cfg.policy == "hint", list_targets=cfg.list_targets, log=log)
+    tcfg, dt = res["_config"], res["_env"].params.dt
+    rows = {name: summarize(res[name], dt) for name in split.scenarios}
+    name = os.path.basename(os.path.normpath(cfg.run_dir)) + (" (planner alone)" if cfg.policy == "hint" else "")
+    units = f"{tcfg.num_seeds} training seeds" if tcfg.num_seeds > 1 and cfg.policy == "trained" else "copies"
+    title = (f"{name}, {cfg.split} split: evaluation seeds {list(split.seeds)}; eval-1/2/3 {cfg.copies} copies x "
+             f"{cfg.targets} targets, layout lists one copy per layout x {cfg.list_targets} targets, per seed; "
+             f"mean ± 95% interval over {units}")
+    out_dir = cfg.out_dir or default_out_dir(cfg)
+    md = write_tables(rows, out_dir, title=title).replace("| policy |", "| scenario |", 1)
+    with open(os.path.join(out_dir, "table.md"), "w") as f:
+        f.write(md)
+    with open(os.path.join(out_dir, "summary.json"), "w") as f:
+        json.dump({"run_dir": cfg.run_dir, "split": cfg.split, "policy": cfg.policy, "seeds": list(split.seeds),
+                   "rows": {k: {m: list(v) for m, v in r.items()} for k, r in rows.items()}}, f, indent=1)
+    log(md)
+    log(f"tables written under {out_dir}")
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = command_args(argv, __doc__)
+    if argv is None:
+        return 0
+    try:
+        cfg = parse(argv)
+        run(cfg)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
