@@ -3,7 +3,13 @@
     python -m experiments.train                          # O-TD3 preset, CPU-sized default
     python -m experiments.train algo=td3 seed=1 num_envs=512 total_steps=2000000
     python -m experiments.train learner.batch_size=256 env.num_beams=180 run_dir=runs/mine
-    python -m experiments.train resume=runs/mine         # continue a run exactly
+    python -m experiments.train resume=runs/mine         # continue a run exactly, from its config.yaml
+    python -m experiments.train resume=runs/mine total_steps=2000000   # ... for longer
+
+Resume continues a run in its own directory from its latest checkpoint, with the run's saved
+config.yaml as the base: only total_steps, eval_every, eval_envs, eval_steps, checkpoint_every,
+checkpoint_buffer and progress may be given with it (`RESUME_OVERRIDES` in otd3_jax/learner/run.py
+says why); any other key is an error before anything compiles.
 
 Top-level keys: algo scenario eval_scenario seed num_seeds num_envs total_steps buffer_size
 learning_starts chunk_steps eval_every eval_envs eval_steps checkpoint_every checkpoint_buffer
@@ -19,14 +25,25 @@ import sys
 from experiments import command_args
 
 
+def _config(argv: list[str]):
+    """The TrainConfig of the command line: the overrides on the preset, or with `resume=<run>` on
+    that run's saved config. Raises ValueError for a bad override or a run that cannot resume."""
+    resume = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]
+    if not resume or not resume[-1]:
+        from otd3_jax.learner.config import parse_overrides
+
+        return parse_overrides(argv)
+    from otd3_jax.learner.run import resume_config
+
+    return resume_config(resume[-1], [a for a in argv if not a.startswith("resume=")])
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = command_args(argv, __doc__)
     if argv is None:
         return 0
-    from otd3_jax.learner.config import parse_overrides
-
     try:
-        cfg = parse_overrides(argv)
+        cfg = _config(argv)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -3,17 +3,28 @@
 A run directory holds `config.yaml` (the resolved config), `metrics.jsonl` (one JSON object per
 chunk), TensorBoard events under `tb/`, orbax checkpoints under `checkpoints/<chunk>/` with a
 `checkpoints/latest.json` marker written last (a crash mid-save never leaves a half checkpoint
-marked as good), and the final policy under `policy/`.
+marked as good; it names the checkpoint relative to the run directory, so a run can be moved or
+copied), the final policy under `policy/`, and `resumes.jsonl` (one JSON object per resume).
+
+Resuming (`resume=<run dir>`) continues the run in its own directory from its latest checkpoint.
+The run's saved `config.yaml` is the base: only the keys in `RESUME_OVERRIDES` may differ from it
+(they are applied, written to `config.yaml` and recorded in `resumes.jsonl`); any other difference
+is a ValueError raised before anything is compiled or written. Chunks after the checkpoint are
+trained again, and their rows, left in `metrics.jsonl` by the interrupted run, are dropped first.
+With the replay buffer in the checkpoint (`checkpoint_buffer=true`) the resumed run is bitwise the
+uninterrupted one; without it the buffer restarts empty, and a warning says the resume is not exact.
+A run whose checkpoint already covers `total_steps` is left as it is ("nothing left to train").
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
 import shutil
 import time
-from typing import Any
+from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -22,9 +33,35 @@ import numpy as np
 from otd3_jax.learner import config as C
 from otd3_jax.learner import train as T
 
+# The keys a resume may change. They set how long the run goes on, how often it is evaluated and
+# checkpointed, and what it prints, not what a training step does or the shapes of the TrainState:
+# eval_envs and eval_steps change only the evaluation program, checkpoint_buffer only what later
+# checkpoints hold, total_steps the number of chunks (and, with a curriculum whose first stage is a
+# share of total_steps, where that stage ends for a run still in it). Every other key would train a
+# different run from the restored state, or could not restore it at all: num_envs, algo, seed,
+# learning rates, scenario, eval_scenario (it pads the training env's geometry), chunk_steps,
+# buffer_size, ...
+RESUME_OVERRIDES = ("total_steps", "eval_every", "eval_envs", "eval_steps", "checkpoint_every",
+                    "checkpoint_buffer", "progress")
+_PLACE_KEYS = ("run_dir", "resume")  # Where a run lives, not what it trains.
+
 
 class NonFiniteError(FloatingPointError):
     """Training produced a NaN/Inf; the last good checkpoint is kept."""
+
+
+def run_keys(seed: int, num_seeds: int) -> tuple[jax.Array, jax.Array]:
+    """(training keys, evaluation keys) of a run: (num_seeds, 2) each, or (2,) for one seed.
+
+    Seed i's key k is the i-th of a split of the seed's key (with jax's default partitionable
+    threefry, seed 0 of several is the one-seed run). It trains with `train_key(k)` and is evaluated
+    with `eval_key(k)`, as in `make_train`: fold_in streams under distinct tags (train.KEY_TAGS), so
+    an evaluation never replays any seed's training (keys taken by index from two splits can
+    coincide: split(k, 1)[0] == split(k, 16)[0]).
+    """
+    seeds = jax.random.split(jax.random.PRNGKey(seed), num_seeds)
+    train, evaluation = jax.vmap(T.train_key)(seeds), jax.vmap(T.eval_key)(seeds)
+    return (train[0], evaluation[0]) if num_seeds == 1 else (train, evaluation)
 
 
 def _checkpointer():
@@ -45,10 +82,21 @@ def _unflat(flat: dict, template):
     return jax.tree_util.tree_unflatten(treedef, [flat.get(jax.tree_util.keystr(k), v) for k, v in paths])
 
 
-def save_checkpoint(run_dir: str, chunk_idx: int, ts: T.TrainState, with_buffer: bool) -> str:
+def _write_marker(run_dir: str, chunk_idx: int, with_buffer: bool, policy: bool) -> None:
+    """Atomically point `latest.json` at checkpoint `chunk_idx` (path relative to the run dir).
+
+    `policy`: `policy/` holds this checkpoint's parameters (saved at a run's last chunk)."""
+    root = os.path.join(run_dir, "checkpoints")
+    tmp = os.path.join(root, "latest.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump({"chunk": chunk_idx, "path": os.path.join("checkpoints", f"{chunk_idx:06d}"),
+                   "buffer": with_buffer, "policy": policy}, f)
+    os.replace(tmp, os.path.join(root, "latest.json"))  # Atomic: the marker only names complete saves.
+
+
+def save_checkpoint(run_dir: str, chunk_idx: int, ts: T.TrainState, with_buffer: bool, policy: bool = False) -> str:
     """Save the whole state (buffer optional) and then mark it as the latest good checkpoint."""
-    root = os.path.join(os.path.abspath(run_dir), "checkpoints")
-    path = os.path.join(root, f"{chunk_idx:06d}")
+    path = os.path.join(os.path.abspath(run_dir), "checkpoints", f"{chunk_idx:06d}")
     if os.path.exists(path):
         shutil.rmtree(path)
     ck = _checkpointer()
@@ -56,20 +104,26 @@ def save_checkpoint(run_dir: str, chunk_idx: int, ts: T.TrainState, with_buffer:
     if with_buffer:
         ck.save(os.path.join(path, "buffer"), _flat(ts.buffer))
     ck.wait_until_finished()
-    tmp = os.path.join(root, "latest.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump({"chunk": chunk_idx, "path": path, "buffer": with_buffer}, f)
-    os.replace(tmp, os.path.join(root, "latest.json"))  # Atomic: the marker only names complete saves.
+    _write_marker(run_dir, chunk_idx, with_buffer, policy)
     return path
 
 
 def latest_checkpoint(run_dir: str) -> dict | None:
-    """The `latest.json` marker of a run, or None."""
+    """The `latest.json` marker of a run with "path" made absolute, or None.
+
+    An absolute path (markers written before paths were relative) is used only if it lies inside
+    `run_dir`; otherwise the run was moved or copied, and its own checkpoint of that chunk is used."""
     p = os.path.join(run_dir, "checkpoints", "latest.json")
     if not os.path.exists(p):
         return None
     with open(p) as f:
-        return json.load(f)
+        mark = json.load(f)
+    root = os.path.abspath(run_dir)
+    path = mark["path"]
+    if os.path.isabs(path) and os.path.commonpath([os.path.realpath(path), os.path.realpath(root)]) != \
+            os.path.realpath(root):
+        path = os.path.join("checkpoints", f"{int(mark['chunk']):06d}")
+    return {**mark, "path": os.path.join(root, path)}
 
 
 def restore_checkpoint(run_dir: str, template: T.TrainState) -> tuple[T.TrainState, int]:
@@ -85,6 +139,185 @@ def restore_checkpoint(run_dir: str, template: T.TrainState) -> tuple[T.TrainSta
     if mark["buffer"]:
         buf = _unflat(ck.restore(os.path.join(mark["path"], "buffer"), abstract(template.buffer)), template.buffer)
     return state.replace(buffer=buf), int(mark["chunk"])
+
+
+# RESUMING
+
+@dataclasses.dataclass(frozen=True)
+class Resume:
+    """A checked resume, before anything is written: where, from which checkpoint, with what config."""
+
+    run_dir: str
+    saved: C.TrainConfig  # The run's config.yaml.
+    config: C.TrainConfig  # `saved` with the allowed overrides applied: what the resumed run trains.
+    changed: dict[str, tuple[Any, Any]]  # Allowed key -> (saved value, new value), for those that differ.
+    mark: dict  # Its latest.json, path resolved.
+
+
+def _flat_config(cfg: C.TrainConfig) -> dict[str, Any]:
+    """Dotted key -> value (tuples as lists, as YAML gives them back)."""
+    out: dict[str, Any] = {}
+
+    def walk(prefix: str, d: dict) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(f"{prefix}{k}.", v)
+            else:
+                out[f"{prefix}{k}"] = list(v) if isinstance(v, tuple) else v
+
+    walk("", dataclasses.asdict(cfg))
+    return out
+
+
+def config_changes(old: C.TrainConfig, new: C.TrainConfig) -> dict[str, tuple[Any, Any]]:
+    """The keys (dotted) whose values differ, with (old, new); where a run lives (run_dir, resume) aside."""
+    a, b = _flat_config(old), _flat_config(new)
+    return {k: (a.get(k), b.get(k)) for k in sorted(a.keys() | b.keys())
+            if k not in _PLACE_KEYS and (k in a, a.get(k)) != (k in b, b.get(k))}
+
+
+def _checked_marker(run_dir: str) -> dict:
+    """The latest.json of a run directory that can be resumed; ValueError naming what is missing."""
+    if not os.path.isdir(run_dir):
+        raise ValueError(f"resume={run_dir!r}: no such directory")
+    if not os.path.isfile(os.path.join(run_dir, "config.yaml")):
+        raise ValueError(f"resume={run_dir!r} is not a run directory: it holds no config.yaml")
+    mark = latest_checkpoint(run_dir)
+    if mark is None:
+        policy = " It holds a policy (config.yaml and params/), not a training run." \
+            if os.path.isdir(os.path.join(run_dir, "params")) else ""
+        raise ValueError(f"resume={run_dir!r}: no training checkpoint to resume from (expected "
+                         f"{os.path.join(run_dir, 'checkpoints', 'latest.json')}).{policy}")
+    if not os.path.isdir(os.path.join(mark["path"], "state")):
+        raise ValueError(f"resume={run_dir!r}: latest.json names checkpoint {mark['path']!r}, which is missing")
+    return mark
+
+
+def plan_resume(cfg: C.TrainConfig) -> Resume:
+    """Check that `cfg` may resume the run `cfg.resume` and say how; reads files, writes none.
+
+    Raises:
+      ValueError: not a resumable run directory, a run_dir other than the resumed one, or keys
+        outside `RESUME_OVERRIDES` that differ from the run's saved config (all of them named).
+    """
+    run_dir = cfg.resume
+    mark = _checked_marker(run_dir)
+    saved = C.from_yaml(os.path.join(run_dir, "config.yaml"))
+    if cfg.run_dir and cfg.run_dir != saved.run_dir and os.path.realpath(cfg.run_dir) != os.path.realpath(run_dir):
+        raise ValueError(f"run_dir={cfg.run_dir!r} with resume={run_dir!r}: a run resumes in its own directory "
+                         f"(copy it to branch off)")
+    changed = config_changes(saved, cfg)
+    refused = {k: v for k, v in changed.items() if k not in RESUME_OVERRIDES}
+    if refused:
+        listed = ", ".join(f"{k} ({old!r} -> {new!r})" for k, (old, new) in refused.items())
+        raise ValueError(f"resume={run_dir!r} cannot change {listed}: the run would no longer be the one saved "
+                         f"(allowed on resume: {', '.join(RESUME_OVERRIDES)})")
+    config = T.replace_config(saved, **{k: new for k, (_, new) in changed.items()})
+    return Resume(run_dir, saved, config, changed, mark)
+
+
+def resume_config(run_dir: str, overrides: Sequence[str] = ()) -> C.TrainConfig:
+    """The config that resumes `run_dir`: its saved config.yaml, `overrides` (key=value) on top.
+
+    Raises:
+      ValueError: as `plan_resume`, or a malformed or badly typed override.
+    """
+    _checked_marker(run_dir)
+    saved = C.from_yaml(os.path.join(run_dir, "config.yaml"))
+    cfg = C.validate(C.merge_overrides(saved, list(overrides)))
+    cfg.resume = run_dir
+    plan_resume(cfg)
+    return cfg
+
+
+def _policy_current(plan: Resume) -> bool:
+    """Whether `policy/` holds the parameters of the latest checkpoint (markers before the flag:
+    whether there is a policy at all)."""
+    return plan.mark.get("policy", os.path.isdir(os.path.join(plan.run_dir, "policy", "params")))
+
+
+def _metric_rows(path: str) -> list[str]:
+    """The lines of metrics.jsonl that parse (a kill mid-write leaves a cut-off last line)."""
+    if not os.path.exists(path):
+        return []
+    good = []
+    with open(path) as f:
+        for line in f:
+            try:
+                json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            good.append(line if line.endswith("\n") else line + "\n")
+    return good
+
+
+def _drop_rows_after(path: str, chunk_idx: int) -> int:
+    """Remove the rows of chunks after `chunk_idx` (to be trained again) from metrics.jsonl; returns how many."""
+    if not os.path.exists(path):
+        return 0
+    with open(path) as f:
+        before = f.read()
+    keep = [line for line in _metric_rows(path) if json.loads(line).get("chunk", -1) <= chunk_idx]
+    if "".join(keep) == before:
+        return 0
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.writelines(keep)
+    os.replace(tmp, path)
+    return len(before.splitlines()) - len(keep)
+
+
+def _last_eval(path: str) -> dict:
+    """The last evaluation logged in metrics.jsonl (keys without the eval/ prefix), or {}."""
+    for line in reversed(_metric_rows(path)):
+        row = json.loads(line)
+        if any(k.startswith("eval/") for k in row):
+            return {k[len("eval/"):]: v for k, v in row.items() if k.startswith("eval/")}
+    return {}
+
+
+def _reopen(plan: Resume, log) -> str:
+    """Write what a resume changes: config.yaml (only if an override changed it), metrics.jsonl
+    without the chunks to be trained again, and a record in resumes.jsonl; returns the run dir."""
+    cfg, chunk_idx = plan.config, int(plan.mark["chunk"])
+    log(f"resuming {plan.run_dir} from chunk {chunk_idx}\n--- resolved config ---\n{C.to_yaml(cfg)}"
+        f"-----------------------")
+    if T.length_note(cfg):
+        log(T.length_note(cfg))
+    if plan.changed:
+        log("changed on resume: " + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in plan.changed.items()))
+        with open(os.path.join(plan.run_dir, "config.yaml"), "w") as f:
+            f.write(C.to_yaml(cfg))
+    dropped = _drop_rows_after(os.path.join(plan.run_dir, "metrics.jsonl"), chunk_idx)
+    if dropped:
+        log(f"dropped {dropped} metrics.jsonl rows after chunk {chunk_idx} (they are trained again)")
+    warnings = []
+    if not plan.mark["buffer"]:
+        warnings.append(f"warning: checkpoint {chunk_idx} holds no replay buffer (saved with checkpoint_buffer="
+                        f"false): the buffer restarts empty, so this resume is not exact (training differs from "
+                        f"an uninterrupted run)")
+    for w in warnings:
+        log(w)
+    record = {"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "from_chunk": chunk_idx, "total_steps": cfg.total_steps,
+              "changed": {k: list(v) for k, v in plan.changed.items()}, "buffer_restored": bool(plan.mark["buffer"]),
+              "metrics_rows_dropped": dropped, "warnings": warnings}
+    with open(os.path.join(plan.run_dir, "resumes.jsonl"), "a") as f:
+        f.write(json.dumps(record) + "\n")
+    return plan.run_dir
+
+
+def _start(cfg: C.TrainConfig, log) -> str:
+    """Create a new run's directory and write its config.yaml; returns the directory."""
+    run_dir = cfg.run_dir or default_run_dir(cfg)
+    cfg.run_dir = run_dir
+    os.makedirs(run_dir, exist_ok=True)
+    resolved = C.to_yaml(cfg)
+    log(f"run_dir: {run_dir}\n--- resolved config ---\n{resolved}-----------------------")
+    if T.length_note(cfg):
+        log(T.length_note(cfg))
+    with open(os.path.join(run_dir, "config.yaml"), "w") as f:
+        f.write(resolved)
+    return run_dir
 
 
 def save_policy(run_dir: str, params: dict, cfg: C.TrainConfig) -> str:
@@ -155,113 +388,147 @@ def enable_compilation_cache() -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-def run(cfg: C.TrainConfig, log=print) -> dict[str, Any]:
-    """Train according to `cfg`; returns the final evaluation (mean over seeds) and the run dir."""
+def _jitted(cfg: C.TrainConfig, train_keys: jax.Array, log):
+    """Jitted (init, chunk, evaluate) over the run's seeds: vmapped for several seeds, else sharded
+    over the local devices' 'data' mesh when there are several. Builds; compiles nothing."""
+    mesh = T.data_mesh(cfg.num_envs) if cfg.num_seeds == 1 else None  # Seeds are vmapped on one device.
+    tr = T.make_trainer(cfg, mesh)
+    if cfg.num_seeds > 1:
+        init, chunk, evaluate = jax.vmap(tr.init), jax.vmap(tr.chunk), jax.vmap(tr.evaluate)
+    else:
+        init, chunk, evaluate = tr.init, tr.chunk, tr.evaluate
+    if mesh is None:
+        return jax.jit(init), jax.jit(chunk, donate_argnums=0), jax.jit(evaluate)
+    shard = tr.state_sharding(jax.eval_shape(init, train_keys))
+    log(f"data parallel over {mesh.devices.size} devices: {cfg.num_envs // mesh.devices.size} copies each")
+    return (jax.jit(init, out_shardings=shard),
+            jax.jit(chunk, in_shardings=(shard,), out_shardings=(shard, None), donate_argnums=0), jax.jit(evaluate))
+
+
+def _chunk_row(m: dict, num_seeds: int) -> tuple[dict, dict | None]:
+    """A chunk's summed metrics as one row (the mean over seeds) and, for several seeds, every
+    seed's value by key (for bands in figures)."""
+    if num_seeds == 1:
+        return T.summarize({k: np.sum(v) for k, v in m.items()}), None
+    seeds = [T.summarize({k: np.sum(v[s]) for k, v in m.items()}) for s in range(num_seeds)]
+    row = {k: float(np.mean([r[k] for r in seeds])) for k in seeds[0]}
+    return row, {k: [float(r[k]) for r in seeds] for k in seeds[0]}
+
+
+def _stop_if_not_finite(row: dict, ts: T.TrainState, chunk_idx: int, run_dir: str, log) -> None:
+    """Raise NonFiniteError (naming the last good checkpoint) on a NaN/Inf loss or parameter."""
+    if math.isfinite(row["training/critic_loss"]) and math.isfinite(row["training/actor_loss"]) and _finite(ts.params):
+        return
+    mark = latest_checkpoint(run_dir)
+    msg = (f"non-finite loss or parameters in chunk {chunk_idx} (critic_loss={row['training/critic_loss']}, "
+           f"actor_loss={row['training/actor_loss']}); stopped. Last good checkpoint: "
+           f"{mark['path'] if mark else 'none'}")
+    log(msg)
+    raise NonFiniteError(msg)
+
+
+def _log_row(row: dict, metrics_path: str, writer) -> None:
+    """One chunk's row: a line of metrics.jsonl and its scalars in TensorBoard."""
+    with open(metrics_path, "a") as f:
+        f.write(json.dumps(row) + "\n")
+    for k, v in row.items():
+        if isinstance(v, float):
+            writer.add_scalar(k, v, row["env_steps"])
+
+
+def _train(cfg: C.TrainConfig, run_dir: str, ts: T.TrainState, chunks: range, chunk, evaluate, log):
+    """Train `chunks`, logging every one and evaluating and checkpointing on cadence (and at the
+    run's last chunk, which also saves the policy). Returns (state, last evaluation, compile+first
+    chunk seconds)."""
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
-    enable_compilation_cache()
-    start_chunk = 0
-    if cfg.resume:
-        saved = C.from_yaml(os.path.join(cfg.resume, "config.yaml"))
-        # Continue the saved run; only the length of training may change on resume.
-        cfg = C.validate(T.replace_config(saved, total_steps=max(cfg.total_steps, saved.total_steps),
-                                          run_dir=cfg.resume, resume=cfg.resume, progress=cfg.progress))
-    run_dir = cfg.run_dir or default_run_dir(cfg)
-    cfg.run_dir = run_dir
-    os.makedirs(run_dir, exist_ok=True)
-    resolved = C.to_yaml(cfg)
-    log(f"run_dir: {run_dir}\n--- resolved config ---\n{resolved}-----------------------")
-    with open(os.path.join(run_dir, "config.yaml"), "w") as f:
-        f.write(resolved)
-
-    S = cfg.num_seeds
-    mesh = T.data_mesh(cfg.num_envs) if S == 1 else None  # Seeds are vmapped on one device.
-    tr = T.make_trainer(cfg, mesh)
-    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), S)
-    if S > 1:
-        init, chunk, evaluate = jax.vmap(tr.init), jax.vmap(tr.chunk), jax.vmap(tr.evaluate)
-    else:
-        keys = keys[0]
-        init, chunk, evaluate = tr.init, tr.chunk, tr.evaluate
-    if mesh is not None:
-        shard = tr.state_sharding(jax.eval_shape(init, keys))
-        log(f"data parallel over {mesh.devices.size} devices: {cfg.num_envs // mesh.devices.size} copies each")
-        init = jax.jit(init, out_shardings=shard)
-        chunk = jax.jit(chunk, in_shardings=(shard,), out_shardings=(shard, None), donate_argnums=0)
-    else:
-        init = jax.jit(init)
-        chunk = jax.jit(chunk, donate_argnums=0)
-    evaluate = jax.jit(evaluate)
-
-    ts = init(keys)
-    if cfg.resume:
-        ts, start_chunk = restore_checkpoint(cfg.resume, ts)
-        start_chunk += 1
-        log(f"resumed from chunk {start_chunk - 1} of {cfg.resume}")
-    n_chunks = T.num_chunks(cfg)
-    writer = SummaryWriter(os.path.join(run_dir, "tb"))
+    S, per_chunk, n_chunks = cfg.num_seeds, cfg.chunk_steps * cfg.num_envs, T.num_chunks(cfg)
     metrics_path = os.path.join(run_dir, "metrics.jsonl")
-    mean = lambda m: {k: float(np.mean(v)) for k, v in m.items()}  # noqa: E731  (over seeds)
-    ev_key = jax.random.PRNGKey(cfg.seed + 10_000)
-    bar = tqdm(total=n_chunks * cfg.chunk_steps * cfg.num_envs, initial=start_chunk * cfg.chunk_steps * cfg.num_envs,
-               unit="step", unit_scale=True, disable=not cfg.progress, dynamic_ncols=True, desc=cfg.algo)
+    writer = SummaryWriter(os.path.join(run_dir, "tb"))
+    bar = tqdm(total=n_chunks * per_chunk, initial=chunks.start * per_chunk, unit="step", unit_scale=True,
+               disable=not cfg.progress, dynamic_ncols=True, desc=cfg.algo)
     last_eval: dict = {}
-    t_start = time.perf_counter()
     compile_s = None
-    for i in range(start_chunk, n_chunks):
-        t0 = time.perf_counter()
-        ts, m = chunk(ts)
-        m = jax.device_get(m)
-        dt = time.perf_counter() - t0
-        if compile_s is None:
-            compile_s = dt
-        if S == 1:
-            row = T.summarize({k: np.sum(v) for k, v in m.items()})
-        else:  # Mean over seeds, and every seed's value under "per_seed" (for bands in figures).
-            seeds = [T.summarize({k: np.sum(v[s]) for k, v in m.items()}) for s in range(S)]
-            row = {k: float(np.mean([r[k] for r in seeds])) for k in seeds[0]}
-            per_seed = {k: [float(r[k]) for r in seeds] for k in seeds[0]}
-        if not (math.isfinite(row["training/critic_loss"]) and math.isfinite(row["training/actor_loss"])
-                and _finite(ts.params)):
-            bar.close()
-            mark = latest_checkpoint(run_dir)
-            msg = (f"non-finite loss or parameters in chunk {i} (critic_loss={row['training/critic_loss']}, "
-                   f"actor_loss={row['training/actor_loss']}); stopped. Last good checkpoint: "
-                   f"{mark['path'] if mark else 'none'}")
-            log(msg)
-            raise NonFiniteError(msg)
-        steps = (i + 1) * cfg.chunk_steps * cfg.num_envs
-        row.update({"chunk": i, "env_steps": steps, "stage": int(np.max(jax.device_get(ts.stage))),
-                    "perf/env_steps_per_s": cfg.chunk_steps * cfg.num_envs * S / dt,
-                    "perf/updates_per_s": cfg.chunk_steps * cfg.learner.updates_per_step * S / dt,
-                    "time_s": time.perf_counter() - t_start})
-        last_chunk = i == n_chunks - 1
-        if (cfg.eval_every and (i + 1) % cfg.eval_every == 0) or last_chunk:
-            ev = jax.device_get(evaluate(ts.params, jax.random.split(ev_key, S) if S > 1 else ev_key))
-            last_eval = mean(ev)
-            row.update({f"eval/{k}": v for k, v in last_eval.items()})
+    t_start = time.perf_counter()
+    try:
+        for i in chunks:
+            t0 = time.perf_counter()
+            ts, m = chunk(ts)
+            m = jax.device_get(m)
+            dt = time.perf_counter() - t0
+            compile_s = dt if compile_s is None else compile_s
+            row, per_seed = _chunk_row(m, S)
+            _stop_if_not_finite(row, ts, i, run_dir, log)
+            row.update({"chunk": i, "env_steps": (i + 1) * per_chunk, "stage": int(np.max(jax.device_get(ts.stage))),
+                        "perf/env_steps_per_s": per_chunk * S / dt,
+                        "perf/updates_per_s": cfg.chunk_steps * cfg.learner.updates_per_step * S / dt,
+                        "time_s": time.perf_counter() - t_start})
+            last_chunk = i == n_chunks - 1
+            if (cfg.eval_every and (i + 1) % cfg.eval_every == 0) or last_chunk:
+                ev = jax.device_get(evaluate(ts.params))
+                last_eval = {k: float(np.mean(v)) for k, v in ev.items()}  # Mean over seeds.
+                row.update({f"eval/{k}": v for k, v in last_eval.items()})
+                if S > 1:
+                    per_seed.update({f"eval/{k}": [float(x) for x in np.ravel(v)] for k, v in ev.items()})
             if S > 1:
-                per_seed.update({f"eval/{k}": [float(x) for x in np.ravel(v)] for k, v in ev.items()})
-        if S > 1:
-            row["per_seed"] = per_seed
-        with open(metrics_path, "a") as f:
-            f.write(json.dumps(row) + "\n")
-        for k, v in row.items():
-            if isinstance(v, float):
-                writer.add_scalar(k, v, steps)
-        bar.update(cfg.chunk_steps * cfg.num_envs)
-        bar.set_postfix(sps=f"{row['perf/env_steps_per_s']:.0f}", success=f"{row['training/success_rate']:.2f}",
-                        eval=f"{last_eval.get('success_rate', float('nan')):.2f}", stage=row["stage"])
-        if (cfg.checkpoint_every and (i + 1) % cfg.checkpoint_every == 0) or last_chunk:
-            save_checkpoint(run_dir, i, ts, cfg.checkpoint_buffer)
-    bar.close()
-    writer.close()
-    policy_dir = save_policy(run_dir, ts.params, cfg)
-    log(f"compile+first chunk: {compile_s:.1f}s, total wall time {time.perf_counter() - t_start:.1f}s")
+                row["per_seed"] = per_seed
+            _log_row(row, metrics_path, writer)
+            bar.update(per_chunk)
+            bar.set_postfix(sps=f"{row['perf/env_steps_per_s']:.0f}", success=f"{row['training/success_rate']:.2f}",
+                            eval=f"{last_eval.get('success_rate', float('nan')):.2f}", stage=row["stage"])
+            if last_chunk:  # The policy first: a checkpoint marked `policy` vouches for it (_policy_current).
+                save_policy(run_dir, ts.params, cfg)
+                save_checkpoint(run_dir, i, ts, cfg.checkpoint_buffer, policy=True)
+            elif cfg.checkpoint_every and (i + 1) % cfg.checkpoint_every == 0:
+                save_checkpoint(run_dir, i, ts, cfg.checkpoint_buffer)
+    finally:
+        bar.close()
+        writer.close()
+    return ts, last_eval, compile_s
+
+
+def run(cfg: C.TrainConfig, log=print) -> dict[str, Any]:
+    """Train according to `cfg`, or continue the run `cfg.resume` (see the module docstring).
+
+    Returns:
+      {"eval": the final evaluation (mean over seeds), "run_dir", "state": the final TrainState, or
+      None when a resumed run had nothing left to train}.
+    Raises:
+      ValueError: a config or resume that cannot run, before anything is compiled or written.
+      NonFiniteError: a NaN/Inf loss or parameter; the last good checkpoint is kept.
+    """
+    plan = plan_resume(cfg) if cfg.resume else None
+    start_chunk = 0 if plan is None else int(plan.mark["chunk"]) + 1
+    cfg = cfg if plan is None else plan.config
+    n_chunks = T.num_chunks(cfg)
+    if plan is not None and start_chunk >= n_chunks and _policy_current(plan):
+        log(f"nothing left to train: {plan.run_dir} has trained {start_chunk} chunks "
+            f"({start_chunk * cfg.chunk_steps * cfg.num_envs} transitions) and total_steps={cfg.total_steps} "
+            f"asks for {n_chunks}; nothing written")
+        return {"eval": _last_eval(os.path.join(plan.run_dir, "metrics.jsonl")), "run_dir": plan.run_dir,
+                "state": None}
+
+    enable_compilation_cache()
+    train_keys, eval_keys = run_keys(cfg.seed, cfg.num_seeds)
+    init, chunk, evaluate = _jitted(cfg, train_keys, log)
+    run_dir = _start(cfg, log) if plan is None else _reopen(plan, log)
+    t_start = time.perf_counter()
+    ts = init(train_keys)
+    if plan is not None:
+        ts, _ = restore_checkpoint(run_dir, ts)
+    if start_chunk < n_chunks:
+        ts, last_eval, compile_s = _train(cfg, run_dir, ts, range(start_chunk, n_chunks), chunk,
+                                          lambda params: evaluate(params, eval_keys), log)
+    else:  # Trained to the end, but stopped before the policy was saved.
+        save_policy(run_dir, ts.params, cfg)
+        _write_marker(run_dir, start_chunk - 1, bool(plan.mark["buffer"]), policy=True)
+        last_eval, compile_s = _last_eval(os.path.join(run_dir, "metrics.jsonl")), None
+    timing = f"compile+first chunk: {compile_s:.1f}s, " if compile_s is not None else ""
+    log(f"{timing}total wall time {time.perf_counter() - t_start:.1f}s")
     log(f"final evaluation on {C.eval_scenario_of(cfg)} (deterministic policy, {cfg.eval_envs} copies x "
         f"{cfg.eval_steps} steps): success_rate={last_eval.get('success_rate', float('nan')):.3f} "
         f"collision_rate={last_eval.get('collision_rate', float('nan')):.3f} "
         f"timeout_rate={last_eval.get('timeout_rate', float('nan')):.3f} goals={last_eval.get('goals', 0):.0f}")
-    log(f"policy saved to {policy_dir}")
+    log(f"policy saved to {os.path.abspath(os.path.join(run_dir, 'policy'))}")
     return {"eval": last_eval, "run_dir": run_dir, "state": ts}
