@@ -139,7 +139,7 @@ def test_moved_and_copied_runs_resume_from_their_own_checkpoints(finished, tmp_p
         assert R.latest_checkpoint(d)["path"] == os.path.join(os.path.abspath(d), "checkpoints", "000001")
 
 
-def test_resume_applies_safe_overrides_and_refuses_the_rest_before_compiling(finished, tmp_path, monkeypatch, capsys):
+def test_resume_applies_safe_overrides_and_refuses_the_rest_before_compiling(finished, tmp_path, capsys):
     d = killed_copy(finished[0], tmp_path / "run")
     before = snapshot(d)
     with CompileCounter() as compiles:
