@@ -1,0 +1,62 @@
+"""Golden rollouts: per-target outcomes of two committed policies, pinned in tests/golden/outcomes.json.
+
+Any change that alters a rollout (env, filter, planner, policy loading, protocol) fails here. When a
+change is meant to alter rollouts, regenerate the file and say why in the commit:
+
+    python tests/test_golden.py --write
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+GOLDEN = os.path.join(HERE, "golden", "outcomes.json")
+POLICIES = ("otd3", "otd3-path-ahead")  # pretrained/<name>, training seed 0.
+SCENARIOS = ("eval-2", "procgen-dev")  # procgen-dev: its first layout (a dev layout, never a test one).
+COPIES, TARGETS, SEED = 2, 4, 0
+
+
+def rollout(policy_name: str, scenario: str) -> dict:
+    """{outcome, actions, path_mm}: (COPIES, TARGETS) lists from the protocol, training seed 0."""
+    from otd3_jax import env as E
+    from otd3_jax.evaluate import make_protocol
+    from otd3_jax.learner.config import env_kwargs
+    from otd3_jax.learner.run import load_policy
+
+    params, cfg, policy = load_policy(os.path.join(ROOT, "pretrained", policy_name))
+    params = jax.tree.map(lambda x: x[0], params)
+    env = E.make(scenario, share_with=(scenario,), **env_kwargs(cfg))
+    data = env.scenario_layouts(scenario)[0]
+    a = jax.device_get(make_protocol(env, policy, targets=TARGETS, copies=COPIES)(params, jax.random.PRNGKey(SEED), data))
+    return dict(outcome=np.asarray(a.outcome).tolist(), actions=np.asarray(a.actions).tolist(),
+                path_mm=np.round(np.asarray(a.path_length) * 1000).astype(int).tolist())
+
+
+@pytest.mark.parametrize("policy_name", POLICIES)
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_golden_rollout(policy_name, scenario):
+    with open(GOLDEN) as f:
+        want = json.load(f)[f"{policy_name}/{scenario}"]
+    got = rollout(policy_name, scenario)
+    assert got["outcome"] == want["outcome"], "per-target outcomes changed (see the module docstring)"
+    assert got["actions"] == want["actions"], "actions per target changed"
+    np.testing.assert_allclose(got["path_mm"], want["path_mm"], atol=2)  # mm: float noise across machines.
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] != ["--write"]:
+        sys.exit(f"usage: python {sys.argv[0]} --write   (regenerates {GOLDEN})")
+    sys.path.insert(0, ROOT)
+    out = {f"{p}/{s}": rollout(p, s) for p in POLICIES for s in SCENARIOS}
+    os.makedirs(os.path.dirname(GOLDEN), exist_ok=True)
+    with open(GOLDEN, "w") as f:
+        json.dump(out, f, indent=1)
+    print(json.dumps(out))
