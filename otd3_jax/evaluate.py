@@ -224,7 +224,7 @@ def _fmt(mean: float, half: float, kind: str) -> str:
 
 def table_markdown(rows: dict[str, dict[str, tuple[float, float]]], title: str = "") -> str:
     """A markdown table, one row per policy, `mean ± 95 % half-width` per metric."""
-    head = "| policy | " + " | ".join(t for _, t, _ in METRICS) + " |"
+    head = "| policy | " + " | ".join(t.replace("|", "\\|") for _, t, _ in METRICS) + " |"  # |Δv| must not split a cell.
     sep = "|---" * (len(METRICS) + 1) + "|"
     lines = ([f"### {title}", ""] if title else []) + [head, sep]
     for name, s in rows.items():
