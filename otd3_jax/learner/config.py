@@ -102,13 +102,27 @@ class HerConfig:
     ratio: float | None = None
 
 
+# The paper's curriculum: 5000 of its 12000 training episodes in the static scene, then 7000 crowded.
+PAPER_FIRST_FRACTION = 5000 / 12000
+
+
 @dataclass
 class CurriculumConfig:
-    """Static -> crowded curriculum counted in episodes, as in the paper (5000 then 7000)."""
+    """Static -> crowded curriculum (the paper's 5000 then 7000 episodes), as a share of training.
+
+    The paper trained one simulator, so its episode count was a measure of experience. Counted over
+    all env copies an episode count is not (at 4096 copies, 5000 episodes are ~1 per copy), so the
+    first stage lasts `first_fraction` of total_steps env transitions (all copies): the same share of
+    the run whatever num_envs. The switch happens after the vectorised step that reaches it.
+    """
 
     enabled: bool = False
     first: str = "train-static"  # The second stage is `scenario`.
-    first_episodes: int = 5000  # Episodes (all copies) spent in `first`.
+    first_fraction: float = PAPER_FIRST_FRACTION  # Share of total_steps (transitions) spent in `first`.
+    # Legacy, for config.yaml files saved before first_fraction existed (they hold first_episodes: 5000):
+    # when set, the switch comes once this many episodes have ended over all copies, as those runs
+    # trained (a length that changes with num_envs), and first_fraction is ignored. Leave it null.
+    first_episodes: int | None = None
 
 
 @dataclass
@@ -223,7 +237,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
            f"'none' unless env.path_hint=true, env.action_mode='omni' and algo is otd3 or td3 (got "
            f"path_hint={cfg.env.path_hint}, action_mode={cfg.env.action_mode!r}, algo={cfg.algo!r})", L.action_prior)
     _check("learner.prior_mix", 0.0 < L.prior_mix < 1.0, "in (0, 1)", L.prior_mix)
-    _check("curriculum.first_episodes", cfg.curriculum.first_episodes >= 0, ">= 0", cfg.curriculum.first_episodes)
+    _check("curriculum.first_fraction", 0.0 <= cfg.curriculum.first_fraction <= 1.0, "in [0, 1]",
+           cfg.curriculum.first_fraction)
+    _check("curriculum.first_episodes", cfg.curriculum.first_episodes is None or cfg.curriculum.first_episodes >= 0,
+           ">= 0 or null (legacy; use first_fraction)", cfg.curriculum.first_episodes)
     return cfg
 
 

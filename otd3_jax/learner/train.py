@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -44,7 +45,7 @@ class TrainState:
     key: jax.Array
     env_steps: jax.Array  # () int32 transitions collected (all copies).
     updates: jax.Array  # () int32 critic / Q updates done.
-    episodes: jax.Array  # () int32 episodes ended (all copies), for the curriculum.
+    episodes: jax.Array  # () int32 episodes ended (all copies), for legacy curricula (first_episodes).
     stage: jax.Array  # () int32 curriculum stage.
 
 
@@ -288,7 +289,9 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
 
     def switch_due(ts: TrainState, episodes: jax.Array) -> jax.Array:
         """() bool: the curriculum leaves its first stage after this step (`episodes`: ended so far)."""
-        return (ts.stage == 0) & (episodes >= cfg.curriculum.first_episodes)
+        if cfg.curriculum.first_episodes is not None:  # Legacy configs: an episode count over all copies.
+            return (ts.stage == 0) & (episodes >= cfg.curriculum.first_episodes)
+        return (ts.stage == 0) & (ts.env_steps + N >= first_stage_steps(cfg))
 
     def env_step(ts: TrainState, _) -> tuple[TrainState, dict]:
         # COLLECT
@@ -395,6 +398,16 @@ def train_key(key: jax.Array) -> jax.Array:
 def eval_key(key: jax.Array) -> jax.Array:
     """The evaluation stream of `key`: never equal to `train_key(key)` nor to a split of `key`."""
     return jax.random.fold_in(key, KEY_TAGS["eval"])
+
+
+def first_stage_steps(cfg: TrainConfig) -> int:
+    """Env transitions (all copies) of the curriculum's first stage: ceil(first_fraction x total_steps).
+
+    The switch comes after the vectorised step that reaches it, so the stage holds that many
+    transitions rounded up to a multiple of num_envs. On resume with a larger total_steps (run.py
+    allows that) a run still in its first stage stretches it to the new total's share.
+    """
+    return math.ceil(cfg.curriculum.first_fraction * cfg.total_steps)
 
 
 def chunk_plan(cfg: TrainConfig) -> tuple[int, int]:
