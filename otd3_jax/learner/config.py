@@ -50,7 +50,9 @@ class EnvConfig:
 
 @dataclass
 class LearnerConfig:
-    """TD3 / DQN hyperparameters (SPEC D5, §5)."""
+    """TD3 / DQN hyperparameters (SPEC D5, §5). The defaults are the td3 preset's: Fujimoto et al.'s
+    values where TD3 has one, plus this trainer's stabilisers (max_grad_norm, reward_scale,
+    updates_per_step; LayerNorm in `networks.MLP`), which Fujimoto's TD3 does not have (`preset`)."""
 
     hidden: tuple[int, ...] = (256, 256)  # MLP widths of actor, critics and Q-network.
     batch_size: int = 256
@@ -62,9 +64,11 @@ class LearnerConfig:
     noise_clip: float = 0.5
     policy_delay: int = 2  # Actor and target updates every `policy_delay` critic updates.
     expl_noise: float = 0.1  # Gaussian exploration std, relative to the action bound.
-    max_grad_norm: float = 10.0  # Global-norm gradient clipping.
-    reward_scale: float = 0.01  # Rewards are multiplied by this before learning (returns of ±2500).
-    updates_per_step: int = 2  # Gradient updates per vectorised env step.
+    max_grad_norm: float = 10.0  # Global-norm gradient clipping (a shared stabiliser; not in TD3).
+    reward_scale: float = 0.01  # Rewards are multiplied by this before learning (returns of ±2500; not in TD3).
+    # Gradient updates per vectorised env step of num_envs transitions: 2 at 256 copies = 0.008 per
+    # transition (TD3 and the paper: 1 per transition).
+    updates_per_step: int = 2
     # Not in the paper: the networks see only the robot-frame part of the observation (no world
     # position, heading or goal x, y; `otd3_jax.env.observation.egocentric`). Needs our env.
     egocentric: bool = False
@@ -166,7 +170,23 @@ def eval_scenario_of(cfg: "TrainConfig") -> str:
 
 
 def preset(algo: str) -> TrainConfig:
-    """The presets of SPEC §5."""
+    """The presets of SPEC §5. Every preset trains through the same learner, so each also carries this
+    trainer's shared stabilisers, which no source algorithm specifies (all `LearnerConfig` fields):
+
+    - LayerNorm after every hidden layer of every network (`networks.MLP`; always on);
+    - global-norm gradient clipping at max_grad_norm = 10;
+    - rewards scaled by reward_scale = 0.01 before learning (terminal rewards of +-2500);
+    - updates_per_step = 2 gradient updates per vectorised step of num_envs copies: at 256 copies
+      2 / 256 = 0.008 updates per transition (Fujimoto et al. and the paper: 1);
+    - the output layers initialised from U(-3e-3, 3e-3) (`networks.LAST_INIT_SCALE`).
+
+    - otd3: the paper's hyperparameters (D5), HER final (D7), safety filter (D6), curriculum.
+    - td3: TD3 (Fujimoto et al. 2018: its loss, and the defaults SPEC §5 names: 256-256, lr 3e-4,
+      tau 0.005, batch 256, smoothing 0.2 / clip 0.5, delay 2, exploration 0.1) with the shared
+      stabilisers above: Fujimoto's TD3 has no LayerNorm, no gradient clipping, no reward scaling and
+      one update per transition. No HER, no filter, no curriculum.
+    - dqn: double DQN with the same stabilisers (its loss is Huber), epsilon-greedy, Polyak targets.
+    """
     if algo not in ALGOS:
         raise ValueError(f"algo={algo!r}: must be one of {ALGOS}")
     cfg = TrainConfig(algo=algo)
@@ -179,7 +199,10 @@ def preset(algo: str) -> TrainConfig:
         cfg.env.safety_filter = True
         cfg.curriculum = CurriculumConfig(enabled=True)
     elif algo == "td3":
-        # Fujimoto et al. 2018: 256-256, lr 3e-4, tau 0.005, batch 256, smoothing 0.2/0.5, delay 2.
+        # Fujimoto et al. 2018's loss and hyperparameters (256-256, lr 3e-4, tau 0.005, batch 256,
+        # smoothing 0.2/0.5, delay 2, exploration 0.1) plus the shared stabilisers (docstring): not
+        # Fujimoto's exact TD3, which has no LayerNorm, clipping or reward scale and 1 update per
+        # transition. Numbers kept as they are: pretrained/td3 was trained with them.
         cfg.learner = LearnerConfig()
     else:
         cfg.learner = LearnerConfig(batch_size=256, tau=0.005)
