@@ -5,6 +5,7 @@ waypoint's analytic cases, and the env with `path_hint=True` (observation, rewar
 from __future__ import annotations
 
 import heapq
+import math
 
 import jax
 import jax.numpy as jnp
@@ -293,3 +294,41 @@ def test_hint_following_policy_reaches_the_goals_of_eval_1(env_mid):
     assert s["static_collision_rate"][0] == 0.0
     with pytest.raises(ValueError, match="path_hint"):
         hint_follower(make("eval-1"))
+
+
+def test_grid_too_coarse_for_its_arena_is_refused():
+    """Two free cell centres (clearance >= need = robot_radius + PATH_MARGIN = 0.25 m) one wavefront
+    step apart can have a wall between them once the step reaches 2 need = 0.5 m: a 16 m arena at
+    path_grid=32 (0.5 m cells) crosses a closed wall, and 12 m (0.375 m cells, 0.53 m diagonal steps)
+    crosses a closed 45-degree one. `planner.check_grid` refuses any grid whose diagonal step is
+    >= 2 need, naming the sizes and the smallest grid that works, at which neither wall is crossed."""
+    import dataclasses
+
+    from otd3_jax.env.scene import arena_walls, make_scene
+    from otd3_jax.env.types import EnvParams
+
+    params = EnvParams(path_hint=True, path_grid=32)
+    field = jax.jit(planner.distance_field, static_argnums=2)
+    cases = [(16.0, (8.0, 0.0, 8.0, 16.0), lambda x, y: x > 8.0),  # A wall across the middle.
+             (12.0, (0.0, 12.0, 12.0, 0.0), lambda x, y: x + y > 12.0)]  # The anti-diagonal.
+    for size, wall, beyond in cases:
+        scene = make_scene(segments=arena_walls(size, size) + [wall], bounds=(0.0, 0.0, size, size), max_segments=8)
+        goal = jnp.asarray([2.0, 2.0])  # On the near side of the wall.
+        c = (np.arange(32) + 0.5) * size / 32
+        X, Y = np.meshgrid(c, c, indexing="xy")
+        D = np.asarray(field(scene, goal, params))
+        assert (D[beyond(X, Y)] < 0.5 * FAR).any(), size  # The field leaks through the closed wall.
+        with pytest.raises(ValueError, match=rf"path_grid=32.*{size:g} x {size:g} m.*path_grid >= \d+") as e:
+            planner.check_grid((size, size), params)
+        g_min = int(str(e.value).split("path_grid >= ")[1].split()[0].rstrip(",;.)"))
+        assert g_min == math.floor(math.hypot(size, size) / 0.5) + 1
+        ok = dataclasses.replace(params, path_grid=g_min)
+        planner.check_grid((size, size), ok)
+        with pytest.raises(ValueError):
+            planner.check_grid((size, size), dataclasses.replace(params, path_grid=g_min - 1))
+        c = (np.arange(g_min) + 0.5) * size / g_min
+        X, Y = np.meshgrid(c, c, indexing="xy")
+        D = np.asarray(field(scene, goal, ok))
+        assert (D[beyond(X, Y)] >= 0.5 * FAR).all() and (D[~beyond(X, Y)] < 0.5 * FAR).any(), size
+    planner.check_grid((8.0, 8.0), params)  # Every preset: 8 m at 32 cells.
+    planner.check_grid((100.0, 100.0), dataclasses.replace(params, path_hint=False))  # No hint, no grid.

@@ -16,6 +16,10 @@ and rewarded along (D4's bearing, progress and speed terms), the direction of a 
   `path_lookahead` cells of the steepest-descent path from the robot's cell that the robot sees
   along a free straight line (so the bearing is not quantised to the grid's 8 directions).
 
+- `check_grid(arena, params)`: eager refusal of a grid too coarse for its arena (cell diagonal
+  >= 2 (robot_radius + PATH_MARGIN)), where the wavefront could step across a wall between two free
+  cells. Call it wherever a scenario's arena meets the env's params, before compiling.
+
 "Free straight line": points sampled along it at most 2 * robot_radius apart all have clearance
 >= need, so no wall crosses it (a wall crossing the line passes within robot_radius of a sample).
 need = robot_radius + PATH_MARGIN; with path_clearance > PATH_MARGIN, need = the smaller of the
@@ -40,6 +44,42 @@ from otd3_jax.env.types import EnvParams, Scene
 PATH_MARGIN = 0.05  # Clearance beyond the robot radius a path cell (and a free line) needs.
 PATH_CLEARANCE_COST = 2.0  # Extra cost per metre out of a cell at the needed clearance (path_clearance > 0).
 _NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))  # (di_y, di_x).
+
+
+def min_grid(arena: tuple[float, float], params: EnvParams) -> int:
+    """The smallest path_grid whose wavefront cannot cross geometry over an arena (width, height) m."""
+    return math.floor(math.hypot(*arena) / (2.0 * _clearance_band(params)[0])) + 1
+
+
+def check_grid(arena: tuple[float, float], params: EnvParams, name: str = "") -> None:
+    """Refuse a path grid too coarse for an arena (eager: call where the scenario's arena is known).
+
+    Why: a free cell's centre has clearance >= need = robot_radius + PATH_MARGIN, and the wavefront
+    steps between neighbouring centres without looking between them. Geometry on a step of length s
+    lies within s / 2 of one of its ends, so no wall, box or disc can lie across a step shorter than
+    2 need; at or beyond it one can (a wall on a cell boundary at 0.5 m cells, i.e. 16 m at G = 32, or
+    a 45-degree wall across diagonal steps from 0.354 m cells, 11.3 m at G = 32). So the longest step,
+    the cell diagonal, must be < 2 need (0.5 m by default): an 8 m arena needs G >= 23.
+    Raises:
+      ValueError: with path_hint on and a diagonal step >= 2 need, naming the arena, path_grid, the
+        cell size and the smallest path_grid that works.
+    """
+    if not params.path_hint:
+        return
+    w, h = float(arena[0]), float(arena[1])
+    G = params.path_grid
+    hx, hy = w / G, h / G
+    need = _clearance_band(params)[0]
+    if math.hypot(hx, hy) < 2.0 * need:
+        return
+    g_min = min_grid((w, h), params)
+    fix = (f"use path_grid >= {g_min} (or a smaller arena)" if g_min <= 256 else
+           f"no path_grid up to 256 works (it would take path_grid >= {g_min}): use a smaller arena")
+    raise ValueError(
+        f"{f'scenario {name!r}: ' if name else ''}path_grid={G} over a {w:g} x {h:g} m arena gives "
+        f"{hx:.3f} x {hy:.3f} m cells, whose diagonal step {math.hypot(hx, hy):.3f} m is not below "
+        f"2 x (robot_radius + PATH_MARGIN) = {2.0 * need:g} m, so the path hint's wavefront could cross a "
+        f"wall between two free cells; {fix}")
 
 
 def _cell_size(bounds: jax.Array, grid: int) -> tuple[jax.Array, jax.Array]:
@@ -175,8 +215,8 @@ def waypoint(field: jax.Array, scene: Scene, position: jax.Array, goal: jax.Arra
     else:
         need_goal = need_c = jnp.float32(_clearance_band(params)[0])
     # VISIBILITY: sample spacing <= 2 robot radii (module docstring) for goals up to 1.5 goal_max_dist
-    # away, and for the chain (<= K cell diagonals long, 2K samples) with cells up to 0.57 m (G = 32
-    # covers an 18 m arena).
+    # away, and for the chain (<= K cell diagonals long, 2K samples) with cells up to 0.57 m (more than
+    # `check_grid` allows: its cells stay below 0.354 m).
     goal_free = _line_free(scene, position, goal[None, 0], goal[None, 1],
                            max(2, math.ceil(1.5 * params.goal_max_dist / (2 * params.robot_radius))), need_goal)[0]
     seen = _line_free(scene, position, cx, cy, 2 * K, need_c)
