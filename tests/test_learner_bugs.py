@@ -139,44 +139,65 @@ def test_her_ratio_is_the_share_of_eligible_transitions_relabelled():
     assert her_share("future", 4, 0.3) == 0.3
 
 
-CURRICULUM = ["scenario=train-dynamic2", "curriculum.enabled=true", "curriculum.first=train-static", "chunk_steps=1",
-              "env.num_beams=36", "env.obs_bins=12", "learner.hidden=[16]", "learner.batch_size=16", "buffer_size=512",
-              "learning_starts=100000", "eval_envs=2", "eval_steps=2", "progress=false", "env.safety_filter=false"]
+# Curriculum runs: 640 transitions, the first stage 0.375 of them (240), HER on; learning never starts.
+CURRICULUM = ["algo=otd3", "scenario=train-dynamic2", "curriculum.enabled=true", "curriculum.first=train-static",
+              "total_steps=640", "curriculum.first_fraction=0.375", "chunk_steps=5", "env.num_beams=36", "env.obs_bins=12",
+              "learner.hidden=[16]", "learner.batch_size=16", "buffer_size=1024", "learning_starts=100000",
+              "learner.updates_per_step=0", "eval_envs=2", "eval_steps=2", "progress=false", "env.safety_filter=false"]
 
 
-def test_curriculum_switch_closes_the_open_episodes():
+@pytest.fixture(scope="module")
+def curriculum_runs():
+    """{num_envs: (trainer, final TrainState, second-stage transitions)} for 8 and 16 copies."""
+    runs = {}
+    for n in (8, 16):
+        cfg = parse_overrides([*CURRICULUM, f"num_envs={n}"])
+        tr = T.make_trainer(cfg)
+        ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+        chunk = jax.jit(tr.chunk)
+        late = 0.0
+        for _ in range(T.num_chunks(cfg)):
+            ts, m = chunk(ts)
+            late += float(m["second_stage_transitions"])
+        runs[n] = tr, ts, late
+    return runs
+
+
+def test_curriculum_length_is_a_share_of_training_not_of_copies(curriculum_runs):
+    """The first stage lasts curriculum.first_fraction x total_steps env transitions whatever num_envs
+    (it was an episode count over all copies: about one episode per copy at 4096 copies)."""
+    assert parse_overrides(CURRICULUM).curriculum.first_episodes is None
+    assert T.first_stage_steps(parse_overrides(CURRICULUM)) == 240
+    for n, (tr, ts, late) in curriculum_runs.items():
+        assert int(ts.stage) == 1 and int(ts.env_steps) == 640
+        assert 640 - late == 240, (n, late)
+
+
+def test_curriculum_switch_closes_the_open_episodes(curriculum_runs):
     """The switch resets every copy into the second stage's scene, so the buffer's open episodes end
     there (not reached: relabelled like a time-out with a position of the first scene) and the next
     transition opens a new episode starting at the reset pose. They used to run on across the switch,
     mixing both scenes in one episode (its HER goal and d0 from the other scene)."""
-    # A first stage one step long (the legacy episode count at 0: switch after the first step), when
-    # no episode has ended yet; chunk_steps=1 shows the switch's column in either implementation.
-    cfg = parse_overrides(["algo=otd3", "num_envs=8", "curriculum.first_episodes=0", *CURRICULUM])
-    tr = T.make_trainer(cfg)
-    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
-    chunk = jax.jit(tr.chunk)
-    switch = None
-    for _ in range(4):
-        ts, _ = chunk(ts)
-        if switch is None and int(ts.stage) == 1:
-            switch = int(ts.buffer.col)  # The first column written in the second stage.
-    assert switch is not None and switch < int(ts.buffer.col) - 2
-    buf = ts.buffer
-    v, table = B.view(buf), B.episode_table(buf)
-    ep = np.asarray(v["episode"])
-    before, after = ep[:, switch - 1], ep[:, switch]
-    assert (before != after).all(), "an episode spans the curriculum switch"
-    n = np.arange(buf.num_envs)
-    C = buf.columns
-    closed = {k: np.asarray(x)[n, before % C] for k, x in table.items()}
-    assert (closed["id"] == before).all() and (closed["status"] != B.RUNNING).all()
-    np.testing.assert_array_equal(closed["end"], switch - 1)
-    opened = {k: np.asarray(x)[n, after % C] for k, x in table.items()}
-    np.testing.assert_allclose(opened["start"], np.asarray(tr.env.achieved_goal(v["obs"][:, switch])))
-    # The first-stage episode's final position is one it reached in the first scene.
-    last = np.asarray(tr.env.achieved_goal(v["next_obs"][:, switch - 1]))
-    pre = np.asarray(tr.env.achieved_goal(v["obs"][:, switch - 1]))
-    np.testing.assert_allclose(closed["final"], np.where(closed["collided"][:, None], pre, last))
+    for n, (tr, ts, _) in curriculum_runs.items():
+        switch = 240 // n  # The first column written in the second stage.
+        buf = ts.buffer
+        assert int(buf.col) <= buf.columns  # Nothing overwritten: columns are steps.
+        v, table = B.view(buf), B.episode_table(buf)
+        ep = np.asarray(v["episode"])
+        before, after = ep[:, switch - 1], ep[:, switch]
+        assert (before != after).all(), "an episode spans the curriculum switch"
+        rows, C = np.arange(buf.num_envs), buf.columns
+        closed = {k: np.asarray(x)[rows, before % C] for k, x in table.items()}
+        assert (closed["id"] == before).all() and (closed["status"] != B.RUNNING).all()
+        np.testing.assert_array_equal(closed["end"], switch - 1)
+        opened = {k: np.asarray(x)[rows, after % C] for k, x in table.items()}
+        np.testing.assert_allclose(opened["start"], np.asarray(tr.env.achieved_goal(v["obs"][:, switch])))
+        # The first-stage episode's final position is one it reached in the first scene.
+        last = np.asarray(tr.env.achieved_goal(v["next_obs"][:, switch - 1]))
+        pre = np.asarray(tr.env.achieved_goal(v["obs"][:, switch - 1]))
+        np.testing.assert_allclose(closed["final"], np.where(closed["collided"][:, None], pre, last))
+        # Most copies were mid-episode at the switch (the check above is not only about ended ones).
+        assert (ep[:, switch - 2] == before).mean() > 0.5
 
 
 def test_training_and_evaluation_keys_are_distinct_named_streams():
@@ -204,23 +225,3 @@ def test_total_steps_rounds_up_to_whole_chunks_and_says_so():
     exact = parse_overrides(["total_steps=1600000"])
     assert T.chunk_plan(exact) == (125, 1_600_000) and T.length_note(exact) == ""
     assert T.chunk_plan(parse_overrides(["total_steps=300", "num_envs=256"])) == (1, 12_800)
-
-
-def test_curriculum_length_is_a_share_of_training_not_of_copies():
-    """The first stage lasts curriculum.first_fraction x total_steps env transitions whatever num_envs
-    (it was an episode count over all copies: about one episode per copy at 4096 copies)."""
-    seen = []
-    for n in (8, 16):
-        cfg = parse_overrides(["algo=td3", f"num_envs={n}", "total_steps=640", "curriculum.first_fraction=0.375",
-                               *CURRICULUM, "chunk_steps=5"])
-        assert cfg.curriculum.first_episodes is None
-        tr = T.make_trainer(cfg)
-        ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
-        chunk = jax.jit(tr.chunk)
-        late = 0.0
-        for _ in range(T.num_chunks(cfg)):
-            ts, m = chunk(ts)
-            late += float(m["second_stage_transitions"])
-        assert int(ts.stage) == 1 and int(ts.env_steps) == 640
-        seen.append(640 - late)
-    assert seen == [240, 240]

@@ -333,7 +333,10 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
                         stage=stage)
         # LEARN
         ready = (ts.env_steps >= cfg.learning_starts) & (B.size(buf) >= lc.batch_size)
-        ts, lm = jax.lax.cond(ready & (lc.updates_per_step > 0), learn, no_learn, ts, k_learn)
+        if lc.updates_per_step > 0:
+            ts, lm = jax.lax.cond(ready, learn, no_learn, ts, k_learn)
+        else:  # Collection only: the updates are not even traced.
+            ts, lm = no_learn(ts, k_learn)
         m = {k: jnp.sum(nxt.metrics.get(k, jnp.zeros(N))) for k in
              ("goals", "static_collisions", "ped_collisions", "timeouts", "episodes", "overrides")}
         m["episodes"] = jnp.sum(nxt.done)
