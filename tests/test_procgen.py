@@ -158,3 +158,10 @@ def test_yaml_speed_error_names_file_and_key(tmp_path):
     path.write_text("arena: [8.0, 8.0]\npedestrians:\n  count: 2\n  speed: [fast, 0.5]\n")
     with pytest.raises(ValueError, match=r"bad\.yaml: pedestrians\.speed=\['fast', 0\.5\]"):
         scenarios.load_yaml(str(path))
+
+
+def test_make_refuses_a_path_grid_too_coarse_for_the_arena():
+    """env.make checks the planner's grid against every scenario's arena before compiling (16 m at 32 cells)."""
+    with pytest.raises(ValueError, match="path_grid"):
+        E.make("eval-2", share_with=("eval-2",), arena=[16.0, 16.0], path_hint=True, path_grid=32)
+    E.make("eval-2", share_with=("eval-2",), arena=[16.0, 16.0], path_hint=True, path_grid=64)

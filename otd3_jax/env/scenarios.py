@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 import yaml
 
-from otd3_jax.env import fastrand, procgen
+from otd3_jax.env import fastrand, planner, procgen
 from otd3_jax.env.scene import arena_walls, box_segments, make_scene, pick_best
 from otd3_jax.env.types import PED_MODELS, EnvParams, ScenarioData, Scene
 
@@ -296,6 +296,8 @@ def to_data(spec: ScenarioSpec, params: EnvParams) -> ScenarioData:
                                 and params.max_segments - 4 * params.max_boxes >= 4 + procgen.MAX_INTERIOR):
         raise ValueError(f"scenario {spec.name!r} is procedural: build the env with share_with including "
                          f"{PROCGEN!r} (procgen_layouts=True and its capacities)")
+    if params.path_hint:  # Eager: a grid too coarse for this arena lets the planner's wavefront cross walls.
+        planner.check_grid(spec.arena, params, spec.name)
     walls = spec.walls
     max_boxes = params.max_boxes
     n_fixed = params.max_segments - 4 * max_boxes
