@@ -225,3 +225,17 @@ def test_total_steps_rounds_up_to_whole_chunks_and_says_so():
     exact = parse_overrides(["total_steps=1600000"])
     assert T.chunk_plan(exact) == (125, 1_600_000) and T.length_note(exact) == ""
     assert T.chunk_plan(parse_overrides(["total_steps=300", "num_envs=256"])) == (1, 12_800)
+
+
+def test_override_reward_turns_filtered_transitions_into_the_collision_they_prevented():
+    """learner.override_reward: overridden rows get the (scaled) reward and become terminal; others untouched."""
+    from otd3_jax.learner.train import override_transitions
+
+    batch = dict(reward=jnp.array([1.0, -2.0, 3.0]), terminal=jnp.array([False, False, True]),
+                 overridden=jnp.array([True, False, False]), obs=jnp.zeros((3, 2)))
+    out = override_transitions(batch, -2500.0, 0.01)
+    np.testing.assert_allclose(np.asarray(out["reward"]), [-25.0, -2.0, 3.0])
+    assert np.asarray(out["terminal"]).tolist() == [True, False, True]
+    assert out["obs"] is batch["obs"]
+    same = override_transitions(batch, None, 0.01)
+    assert same is batch  # None: learned as executed.

@@ -218,6 +218,11 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     """Range checks with messages naming the value and the allowed range."""
     _check("algo", cfg.algo in ALGOS, f"one of {ALGOS}", cfg.algo)
     _check("scenario", all(scenario_names(cfg.scenario)), "a scenario name or path, or a mixture 'a+b'", cfg.scenario)
+    from otd3_jax.splits import check_not_test  # Training and its monitor never see a test layout (D11).
+
+    check_not_test(cfg.scenario, "scenario")
+    check_not_test(cfg.eval_scenario, "eval_scenario")
+    check_not_test(cfg.curriculum.first, "curriculum.first")
     _check("num_envs", cfg.num_envs >= 1, ">= 1", cfg.num_envs)
     _check("num_seeds", cfg.num_seeds >= 1, ">= 1", cfg.num_seeds)
     _check("total_steps", cfg.total_steps >= cfg.num_envs, f">= num_envs ({cfg.num_envs})", cfg.total_steps)
@@ -318,6 +323,8 @@ def from_yaml(path: str) -> TrainConfig:
         cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(preset(algo)), loaded))
     except OmegaConfBaseException as e:
         raise ValueError(f"config file {path}: {str(e).splitlines()[0]}") from None
+    except OSError as e:
+        raise ValueError(f"config file {path}: cannot be read ({e.strerror or e})") from None
     return validate(cfg)
 
 

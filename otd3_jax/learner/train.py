@@ -112,7 +112,8 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         raise ValueError(f"num_envs={cfg.num_envs} and learner.batch_size={cfg.learner.batch_size} must be "
                          f"divisible by the number of devices ({ndev})")
     env = build_env(cfg, cfg.scenario) if env is None else env
-    eval_env = (build_env(cfg, eval_scenario_of(cfg)) if eval_env is None and hasattr(env, "scenario")
+    own_eval = eval_env is None and hasattr(env, "scenario")
+    eval_env = (build_env(cfg, eval_scenario_of(cfg)) if own_eval
                 else (eval_env or env))
     ours = hasattr(env, "reset_with")
     N, D, A = cfg.num_envs, env.observation_size, env.action_size
@@ -124,10 +125,8 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
     fns = GoalFns(env.achieved_goal, env.relabel, env.relabel_transition) if her else None
     columns = B.columns_for(cfg.buffer_size, N)
     if ours:  # Scenario data per copy (N, ...): a mixture assigns copy i to scenario i mod k.
-        def per_copy(names):
-            datas = [env.scenario_data(n) for n in names]
-            idx = np.arange(N) % len(datas)
-            return jax.tree.map(lambda *xs: jnp.stack(xs)[idx], *datas)
+        def per_copy(names):  # A layout list (procgen-dev) spreads its layouts over the copies too.
+            return env.scenario_batch(names, N)
 
         stages = (per_copy([cfg.curriculum.first]),) if cfg.curriculum.enabled else ()
         stages += (per_copy(scenario_names(cfg.scenario)),)
@@ -196,11 +195,7 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         batch = B.gather(buf, rows, cols)
         batch = relabel_batch(buf, rows, cols, batch, k_h, her or "none", cfg.her.k, fns, lc.reward_scale,
                               cfg.her.ratio)
-        if lc.override_reward is not None:  # Filtered actions count as the collision they prevented.
-            ov = batch["overridden"]
-            batch["reward"] = jnp.where(ov, lc.override_reward * lc.reward_scale, batch["reward"])
-            batch["terminal"] = batch["terminal"] | ov
-        return batch
+        return override_transitions(batch, lc.override_reward, lc.reward_scale)
 
     if mesh is None:
         def sample(buf, key):
@@ -351,9 +346,15 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         ts, m = jax.lax.scan(env_step, ts, None, length=cfg.chunk_steps)
         return ts, {k: jnp.sum(v) for k, v in m.items()}
 
+    eval_layouts = eval_env.scenario_batch(scenario_names(eval_scenario_of(cfg)), cfg.eval_envs) if own_eval else None
+
     def evaluate(params, key) -> dict:
         """Deterministic policy, `eval_envs` copies, `eval_steps` steps on the eval scenario."""
-        st = jax.vmap(eval_env.reset)(jax.random.split(key, cfg.eval_envs))
+        keys = jax.random.split(key, cfg.eval_envs)
+        if eval_layouts is None:
+            st = jax.vmap(eval_env.reset)(keys)
+        else:  # Our env: copy i in layout i mod count of the eval scenario (one for a preset).
+            st = jax.vmap(eval_env.reset_with)(keys, eval_layouts)
 
         def body(st, _):
             st = E.step_batch(eval_env)(st, policy(params, st.obs))
@@ -424,6 +425,16 @@ def chunk_plan(cfg: TrainConfig) -> tuple[int, int]:
     per_chunk = cfg.num_envs * cfg.chunk_steps
     chunks = max(1, -(-cfg.total_steps // per_chunk))
     return chunks, chunks * per_chunk
+
+
+def override_transitions(batch: dict, override_reward: float | None, reward_scale: float) -> dict:
+    """A batch whose safety-filtered transitions (`overridden` (B,) bool) are learned as the collision
+    they prevented: reward `override_reward` (scaled like the others) and terminal. None: unchanged."""
+    if override_reward is None:
+        return batch
+    ov = batch["overridden"]
+    return dict(batch, reward=jnp.where(ov, override_reward * reward_scale, batch["reward"]),
+                terminal=batch["terminal"] | ov)
 
 
 def num_chunks(cfg: TrainConfig) -> int:
