@@ -7,7 +7,8 @@
 Keys: run_dir (a run directory or a policy folder, e.g. `pretrained/otd3`), scenario (eval-1 | eval-2 |
 eval-3 | all | any preset | procgen-dev | a YAML path; procgen-test and the test split's evaluation
 seeds are refused: reported numbers come from `python -m experiments.benchmark split=test`), targets (consecutive targets per copy, 100), copies (16),
-seed (evaluation seed, 0), out_dir (default <run_dir>/eval), gif (true: also a GIF per scenario),
+seed (evaluation seed, 0), out_dir (default eval/<policy folder name>: never inside the policy folder,
+so committed pretrained/ folders stay clean), gif (true: also a GIF per scenario),
 policy (trained, or hint: instead of the trained policy, drive at the path hint's waypoint under the
 run's env options, which need env.path_hint; the planner alone, without learning),
 and env.<option>=<value> to evaluate under other env options than the policy trained with (e.g.
@@ -164,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     tcfg, env = res["_config"], res["_env"]
-    out_dir = cfg.out_dir or os.path.join(cfg.run_dir, "eval")
+    out_dir = cfg.out_dir or os.path.join("eval", os.path.basename(os.path.normpath(cfg.run_dir)))
     if cfg.policy == "hint":
         label = "hint follower"
     else:
