@@ -12,3 +12,15 @@ def command_args(argv: list[str] | None, doc: str | None) -> list[str] | None:
         print(doc)
         return None
     return argv
+
+
+def main_of(body, argv: list[str] | None, doc: str | None) -> int:
+    """A command's exit status: 0 after --help, `body(argv)`'s status, or 2 with `error: ...` for a ValueError."""
+    argv = command_args(argv, doc)
+    if argv is None:
+        return 0
+    try:
+        return body(argv)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2

@@ -23,7 +23,7 @@ import os
 import sys
 from dataclasses import dataclass
 
-from experiments import command_args
+from experiments import main_of
 
 
 @dataclass
@@ -92,16 +92,11 @@ def run(cfg: BenchmarkConfig, log=print) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = command_args(argv, __doc__)
-    if argv is None:
+    def body(args: list[str]) -> int:
+        run(parse(args))
         return 0
-    try:
-        cfg = parse(argv)
-        run(cfg)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+
+    return main_of(body, argv, __doc__)
 
 
 if __name__ == "__main__":

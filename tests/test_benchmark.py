@@ -1,0 +1,41 @@
+"""experiments.benchmark: arguments, where it writes, and (slow) a whole small run."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from experiments import benchmark
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+OTD3 = os.path.join(ROOT, "pretrained", "otd3")
+
+
+def test_bad_arguments_are_clear_errors(capsys):
+    assert benchmark.main([f"run_dir={OTD3}", "split=validation"]) == 2
+    assert "split='validation' is invalid: must be one of ['dev', 'test']" in capsys.readouterr().err
+    assert benchmark.main(["run_dir=/nonexistent", "split=dev"]) == 2
+    assert benchmark.main([f"run_dir={OTD3}", "copies=0"]) == 2
+    assert benchmark.main([f"run_dir={OTD3}", "policy=planner"]) == 2
+    assert benchmark.main([f"run_dir={OTD3}", "spilt=dev"]) == 2  # Unknown key.
+
+
+def test_default_out_dir_is_outside_the_policy_folder():
+    cfg = benchmark.parse([f"run_dir={OTD3}/", "split=test"])
+    assert benchmark.default_out_dir(cfg) == os.path.join("eval", "otd3", "benchmark-test")
+    cfg = benchmark.parse([f"run_dir={OTD3}", "split=dev", "policy=hint"])
+    assert benchmark.default_out_dir(cfg).endswith("benchmark-dev-hint")
+
+
+@pytest.mark.slow
+def test_small_dev_benchmark_writes_one_table(tmp_path):
+    """One row per dev scenario; the layout list runs one copy per layout; intervals over 3 training seeds."""
+    rows = benchmark.run(benchmark.parse([f"run_dir={OTD3}", "split=dev", "targets=2", "copies=2",
+                                          "list_targets=1", f"out_dir={tmp_path}"]))
+    assert list(rows) == ["eval-1", "eval-2", "eval-3", "procgen-dev"]
+    md = (tmp_path / "table.md").read_text()
+    assert "| scenario |" in md and "| procgen-dev |" in md and "\\|Δv\\|" in md
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["seeds"] == [0] and 0.0 <= summary["rows"]["eval-2"]["success_rate"][0] <= 1.0
