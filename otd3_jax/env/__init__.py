@@ -9,7 +9,7 @@ from otd3_jax.env.env import METRIC_KEYS, NavEnv, sample_goal, sample_pose, step
 from otd3_jax.env.lidar import scan
 from otd3_jax.env.scenarios import PRESETS, SCENARIO_NAMES, ScenarioSpec, get_spec, get_specs
 from otd3_jax.env.scene import make_scene
-from otd3_jax.env.types import EnvParams, EnvState, Pedestrians, RewardCoefs, ScenarioData, Scene
+from otd3_jax.env.types import PED_MODELS, EnvParams, EnvState, Pedestrians, RewardCoefs, ScenarioData, Scene
 
 _SCENARIO_OVERRIDES = {"randomize", "num_peds", "ped_speed", "ped_heading_noise", "arena"}
 _PARAM_FIELDS = {f.name for f in dataclasses.fields(EnvParams)}
@@ -45,13 +45,18 @@ def make(
             f"unknown env option(s) {sorted(unknown | {'reward_' + c for c in bad_coef})}; allowed: EnvParams fields "
             f"{sorted(_PARAM_FIELDS)}, scenario fields {sorted(_SCENARIO_OVERRIDES)}, reward_<{'|'.join(sorted(_COEF_FIELDS))}>"
         )
+    if overrides.get("ped_model") in PED_MODELS:  # One model asked for: this env's own scenario walks by it.
+        scen_over["ped_model"] = overrides["ped_model"]
     if scen_over:
         scen_over = {k: (tuple(v) if isinstance(v, list) else v) for k, v in scen_over.items()}
         spec = dataclasses.replace(spec, **scen_over)
     own = get_specs(name_or_path) if isinstance(name_or_path, str) else ()
     others = [o for s in (PRESETS if share_with is None else share_with) for o in get_specs(s)]
     caps = scenarios.capacities([spec, *own, *others])
-    overrides.setdefault("ped_model", caps.pop("ped_model"))
+    # Pedestrian models: this scenario's and those it is explicitly shared with (not the default set,
+    # which only sizes the padding): "mixed" compiles both and each copy walks by its scenario's model.
+    models = {m for sp in [spec, *own, *(others if share_with is not None else [])] for m in sp.ped_models}
+    overrides.setdefault("ped_model", models.pop() if len(models) == 1 else "mixed")
     overrides.setdefault("procgen_layouts", caps.pop("procgen_layouts"))
     randomize = caps.pop("randomize_layouts")
     overrides.setdefault("randomize_layouts", randomize)

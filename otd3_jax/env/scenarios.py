@@ -240,7 +240,6 @@ def capacities(specs: list[ScenarioSpec]) -> dict[str, int]:
     proc = any(s.procedural for s in specs)
     max_walls = max(4 + (procgen.MAX_INTERIOR if s.procedural else len(s.segments)) for s in specs)
     max_boxes = max(procgen.MAX_BOXES if s.procedural else len(s.boxes) for s in specs)
-    models = {m for s in specs for m in s.ped_models}
     return dict(
         max_segments=max_walls + 4 * max_boxes,
         max_circles=max(procgen.MAX_DISCS if s.procedural else max(1, len(s.discs)) for s in specs),
@@ -248,7 +247,6 @@ def capacities(specs: list[ScenarioSpec]) -> dict[str, int]:
         max_peds=max(s.num_peds for s in specs),
         randomize_layouts=any(s.randomize for s in specs),
         procgen_layouts=proc,
-        ped_model=models.pop() if len(models) == 1 else "mixed",
     )
 
 
