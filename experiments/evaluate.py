@@ -122,11 +122,10 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
         check_hint_follower(cfg.env.path_hint, cfg.env.action_mode)
     fixed = [n for n in scenarios if n not in LAYOUT_LISTS]
     groups = ([fixed] if fixed else []) + [[n] for n in scenarios if n in LAYOUT_LISTS]
+    envs = [E.make(group[0], share_with=tuple(group), **env_kwargs(cfg)) for group in groups]  # Bad options fail here.
     params, _, trained = (None, None, None) if scripted else load_policy(path)
-    out: dict = {"_config": cfg}
-    for group in groups:
-        env = E.make(group[0], share_with=tuple(group), **env_kwargs(cfg))
-        out["_env"] = out.get("_env", env)
+    out: dict = {"_config": cfg, "_env": envs[0]}
+    for group, env in zip(groups, envs):
         policy = hint_follower(env) if scripted else trained  # The network does not depend on the env.
         for name in group:
             listed = name in LAYOUT_LISTS
