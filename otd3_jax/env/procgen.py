@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from otd3_jax.env import fastrand
-from otd3_jax.env.scene import point_segment_distance
+from otd3_jax.env.scene import arena_walls, point_segment_distance
 from otd3_jax.env.types import PED_MODELS
 
 # Capacities of a layout: interior wall segments (2 per wall with a door, 1 stub), discs, boxes, pedestrians.
@@ -225,8 +225,8 @@ def layout_scene(g: dict, arena: tuple[float, float] = (8.0, 8.0)):
     from otd3_jax.env.types import Scene
 
     w, h = arena
-    walls = np.array([[0, 0, w, 0], [w, 0, w, h], [w, h, 0, h], [0, h, 0, 0]], np.float32)
-    segs = jnp.concatenate([walls, g["interior"], _box_edges(jnp.asarray(g["boxes"]))])
+    segs = jnp.concatenate([jnp.asarray(arena_walls(w, h), jnp.float32), g["interior"],
+                            _box_edges(jnp.asarray(g["boxes"]))])
     mask = jnp.concatenate([jnp.ones(4, bool), g["interior_mask"], jnp.repeat(g["box_mask"], 4)])
     return Scene(segments=segs, segment_mask=mask, circles=jnp.asarray(g["discs"]), circle_mask=jnp.asarray(g["disc_mask"]),
                  bounds=jnp.asarray([0.0, 0.0, w, h], jnp.float32), boxes=jnp.asarray(g["boxes"]),

@@ -125,11 +125,9 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
     fns = GoalFns(env.achieved_goal, env.relabel, env.relabel_transition) if her else None
     columns = B.columns_for(cfg.buffer_size, N)
     if ours:  # Scenario data per copy (N, ...): a mixture assigns copy i to scenario i mod k.
-        def per_copy(names):  # A layout list (procgen-dev) spreads its layouts over the copies too.
-            return env.scenario_batch(names, N)
-
-        stages = (per_copy([cfg.curriculum.first]),) if cfg.curriculum.enabled else ()
-        stages += (per_copy(scenario_names(cfg.scenario)),)
+        # A layout list (procgen-dev) spreads its layouts over the copies too.
+        stages = (env.scenario_batch([cfg.curriculum.first], N),) if cfg.curriculum.enabled else ()
+        stages += (env.scenario_batch(scenario_names(cfg.scenario), N),)
     else:
         if len(scenario_names(cfg.scenario)) > 1:
             raise ValueError(f"scenario={cfg.scenario!r}: a mixture needs our env")
