@@ -50,7 +50,9 @@ def make(
     if scen_over:
         scen_over = {k: (tuple(v) if isinstance(v, list) else v) for k, v in scen_over.items()}
         spec = dataclasses.replace(spec, **scen_over)
-    own = get_specs(name_or_path) if isinstance(name_or_path, str) else ()
+    # A layout list's other layouts (its first is `spec`); none for a single scenario, whose overridden
+    # spec must not be padded for as it was before the overrides.
+    own = get_specs(name_or_path)[1:] if isinstance(name_or_path, str) else ()
     others = [o for s in (PRESETS if share_with is None else share_with) for o in get_specs(s)]
     caps = scenarios.capacities([spec, *own, *others])
     # Pedestrian models: this scenario's and those it is explicitly shared with (not the default set,
