@@ -172,6 +172,22 @@ def gather(buf: Buffer, rows: jax.Array, cols: jax.Array) -> dict[str, jax.Array
     return _unpack(buf, buf.data[cols, rows])
 
 
+def gather_steps(buf: Buffer, rows: jax.Array, cols: jax.Array, n: int) -> dict[str, jax.Array]:
+    """The transitions at (rows, cols) and the n - 1 that followed each in its copy, as a dict of
+    (B, n, ...) arrays (the `gather` fields) plus `valid` (B, n) bool: step k was written and belongs
+    to the same episode as step 0 (a copy's episodes occupy consecutive columns, so once a step is
+    invalid every later one is too). Step 0 is always valid for a sampled transition."""
+    C = buf.columns
+    k = jnp.arange(n)
+    at = (cols[:, None] + k) % C
+    # Columns written after `cols` (the newest is (col - 1) % C, whether or not the ring has wrapped).
+    written_after = jnp.mod((buf.col - 1) % C - cols, C)
+    same = buf.episode[at, rows[:, None]] == buf.episode[cols, rows][:, None]
+    out = _unpack(buf, buf.data[at, rows[:, None]])
+    out["valid"] = same & (k[None] <= written_after[:, None])
+    return out
+
+
 def next_obs_at(buf: Buffer, rows: jax.Array, cols: jax.Array) -> jax.Array:
     """The stored next observations (..., D) at (rows, cols)."""
     return buf.data[cols, rows, buf.obs_dim:2 * buf.obs_dim]

@@ -19,6 +19,7 @@ from omegaconf.errors import OmegaConfBaseException
 ALGOS = ("otd3", "td3", "dqn")
 HER_STRATEGIES = ("none", "final", "future")
 ACTION_PRIORS = ("none", "hint", "hint-mix")
+DEMOS = ("none", "hint")
 
 
 @dataclass
@@ -80,6 +81,17 @@ class LearnerConfig:
     # Needs env.path_hint=true, omni actions, a TD3 algo.
     action_prior: str = "none"
     prior_mix: float = 0.35  # hint-mix's share of the learned action, in (0, 1).
+    # Not in the paper: n-step TD targets (1 = TD3's one-step target): rewards of up to n_step stored
+    # steps of the same episode, cut at its end (`losses.n_step_batch`). Needs her.strategy=none.
+    n_step: int = 1
+    # Not in the paper: "hint" regularises the actor towards the hint follower's action (a full-speed
+    # step towards the path hint's waypoint) as TD3+BC does towards a dataset's actions
+    # (`losses.demo_actor_loss`), at training time only: the policy acts by its network alone.
+    # demo_weight decays linearly to 0 over the first demo_decay of total_steps (0 = constant).
+    # Needs env.path_hint=true, omni actions, a TD3 algo.
+    demo: str = "none"
+    demo_weight: float = 0.0
+    demo_decay: float = 0.0
     # Safety-filter transitions (D6) are learned as the collision they prevented: this reward and
     # terminal. Without it a filtered policy never sees a collision and learns to push against
     # obstacles (measured: 70% of actions overridden, 0% success). None = learn them as executed.
@@ -264,6 +276,16 @@ def validate(cfg: TrainConfig) -> TrainConfig:
                                                                  and cfg.algo != "dqn"),
            f"'none' unless env.path_hint=true, env.action_mode='omni' and algo is otd3 or td3 (got "
            f"path_hint={cfg.env.path_hint}, action_mode={cfg.env.action_mode!r}, algo={cfg.algo!r})", L.action_prior)
+    _check("learner.n_step", L.n_step >= 1, ">= 1", L.n_step)
+    _check("learner.n_step", L.n_step == 1 or cfg.her.strategy == "none",
+           f"1 with her.strategy={cfg.her.strategy!r} (a relabelled goal changes every reward of the run)", L.n_step)
+    _check("learner.demo", L.demo in DEMOS, f"one of {DEMOS}", L.demo)
+    _check("learner.demo", L.demo == "none" or (cfg.env.path_hint and cfg.env.action_mode == "omni"
+                                                 and cfg.algo != "dqn"),
+           f"'none' unless env.path_hint=true, env.action_mode='omni' and algo is otd3 or td3 (got "
+           f"path_hint={cfg.env.path_hint}, action_mode={cfg.env.action_mode!r}, algo={cfg.algo!r})", L.demo)
+    _check("learner.demo_weight", L.demo_weight >= 0, ">= 0", L.demo_weight)
+    _check("learner.demo_decay", 0.0 <= L.demo_decay <= 1.0, "in [0, 1]", L.demo_decay)
     _check("learner.prior_mix", 0.0 < L.prior_mix < 1.0, "in (0, 1)", L.prior_mix)
     _check("curriculum.first_fraction", 0.0 <= cfg.curriculum.first_fraction <= 1.0, "in [0, 1]",
            cfg.curriculum.first_fraction)

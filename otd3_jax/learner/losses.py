@@ -17,8 +17,9 @@ import optax
 
 
 def td3_target(reward, terminal, next_obs, key, target_actor: Callable, target_critic: Callable,
-               discount: float, policy_noise: float, noise_clip: float) -> jax.Array:
-    """The clipped double-Q target y (B,), with target-policy smoothing."""
+               discount, policy_noise: float, noise_clip: float) -> jax.Array:
+    """The clipped double-Q target y (B,), with target-policy smoothing; `discount` a float or (B,)
+    (an n-step batch's gamma^m, `n_step_batch`)."""
     a_next = target_actor(next_obs)
     noise = jnp.clip(policy_noise * jax.random.normal(key, a_next.shape), -noise_clip, noise_clip)
     a_next = jnp.clip(a_next + noise, -1.0, 1.0)
@@ -26,32 +27,70 @@ def td3_target(reward, terminal, next_obs, key, target_actor: Callable, target_c
     return reward + discount * (1.0 - terminal.astype(jnp.float32)) * jnp.minimum(q1, q2)
 
 
-def make_td3_losses(actor, critic, discount: float, policy_noise: float, noise_clip: float):
+def demo_actor_loss(q: jax.Array, action: jax.Array, demo_action: jax.Array, weight) -> jax.Array:
+    """TD3+BC's actor loss (Fujimoto & Gu 2021) with a demonstrator in place of a dataset's actions:
+    -mean Q / mean |Q| + weight * mean ||mu(s) - demo(s)||^2, with q (B,), actions (B, A). Dividing by
+    mean |Q| (not differentiated) makes `weight` a share of the loss whatever the scale of returns;
+    weight 0 is TD3's loss, rescaled (the same direction for Adam)."""
+    lam = 1.0 / (jax.lax.stop_gradient(jnp.mean(jnp.abs(q))) + 1e-6)
+    return -lam * jnp.mean(q) + weight * jnp.mean(jnp.sum((action - demo_action) ** 2, -1))
+
+
+def n_step_batch(steps: dict, discount: float) -> dict:
+    """n-step transitions (B, ...) from runs of stored steps (B, n, ...) (`buffer.gather_steps`: valid
+    (B, n) bool; rewards already scaled, safety overrides already terminal):
+
+        R = sum_{k<m} gamma^k r_k,   y = R + gamma^m (1 - terminal_{m-1}) Q'(next_obs_{m-1}, .)
+
+    m = the steps up to the first terminal one, within the valid run (the same episode, written): a
+    time-out ends the run without a terminal, so the target bootstraps from its true last observation.
+    Returns the first step's obs, action, overridden; reward R; terminal, next_obs of step m-1;
+    `discount` gamma^m (B,)."""
+    valid, term = steps["valid"], steps["terminal"]
+    n = valid.shape[1]
+    terminal_before = jnp.cumsum(term, axis=1) - term  # Terminal steps strictly before step k.
+    inc = valid & (terminal_before == 0)
+    m = jnp.sum(inc, axis=1)  # >= 1: step 0 is always valid.
+    last = jnp.maximum(m - 1, 0)
+    rows = jnp.arange(valid.shape[0])
+    g = discount ** jnp.arange(n, dtype=jnp.float32)
+    return dict(obs=steps["obs"][:, 0], action=steps["action"][:, 0], overridden=steps["overridden"][:, 0],
+                reward=jnp.sum(jnp.where(inc, steps["reward"] * g, 0.0), axis=1),
+                terminal=term[rows, last], next_obs=steps["next_obs"][rows, last],
+                discount=discount ** m.astype(jnp.float32))
+
+
+def make_td3_losses(actor, critic, discount: float, policy_noise: float, noise_clip: float, demo: Callable | None = None):
     """Returns (critic_loss, actor_loss) closures over the flax modules.
 
-    critic_loss(critic_params, target_actor_params, target_critic_params, batch, key) -> (loss, aux)
-    actor_loss(actor_params, critic_params, batch) -> (loss, aux)
+    critic_loss(critic_params, target_actor_params, target_critic_params, batch, key) -> (loss, aux);
+      a batch with `discount` (B,) (n-step) uses it in place of `discount`.
+    actor_loss(actor_params, critic_params, batch, demo_weight) -> (loss, aux): TD3's, or with a
+      demonstrator `demo` (obs (B, D) -> actions (B, A)) `demo_actor_loss`.
     """
 
     def critic_loss(critic_params, target_actor_params, target_critic_params, batch: dict, key):
         y = td3_target(batch["reward"], batch["terminal"], batch["next_obs"], key,
                        lambda o: actor.apply(target_actor_params, o),
                        lambda o, a: critic.apply(target_critic_params, o, a),
-                       discount, policy_noise, noise_clip)
+                       batch.get("discount", discount), policy_noise, noise_clip)
         y = jax.lax.stop_gradient(y)
         q1, q2 = critic.apply(critic_params, batch["obs"], batch["action"])
         loss = jnp.mean((q1 - y) ** 2) + jnp.mean((q2 - y) ** 2)
         return loss, dict(q=jnp.mean(q1), target=jnp.mean(y))
 
-    def actor_loss(actor_params, critic_params, batch: dict):
-        q1, _ = critic.apply(critic_params, batch["obs"], actor.apply(actor_params, batch["obs"]))
-        return -jnp.mean(q1), {}
+    def actor_loss(actor_params, critic_params, batch: dict, demo_weight=0.0):
+        a = actor.apply(actor_params, batch["obs"])
+        q1, _ = critic.apply(critic_params, batch["obs"], a)
+        if demo is None:
+            return -jnp.mean(q1), {}
+        return demo_actor_loss(q1, a, demo(batch["obs"]), demo_weight), {}
 
     return critic_loss, actor_loss
 
 
 def double_dqn_target(reward, terminal, next_obs, q_online: Callable, q_target: Callable,
-                      discount: float) -> jax.Array:
+                      discount) -> jax.Array:
     """y (B,) = r + gamma (1 - terminal) Q_target(s', argmax_a Q_online(s', a))."""
     a_star = jnp.argmax(q_online(next_obs), axis=-1)
     q_next = jnp.take_along_axis(q_target(next_obs), a_star[:, None], axis=-1)[:, 0]
@@ -64,7 +103,8 @@ def make_dqn_loss(qnet, discount: float):
     def dqn_loss(q_params, target_params, batch: dict):
         y = jax.lax.stop_gradient(double_dqn_target(
             batch["reward"], batch["terminal"], batch["next_obs"],
-            lambda o: qnet.apply(q_params, o), lambda o: qnet.apply(target_params, o), discount))
+            lambda o: qnet.apply(q_params, o), lambda o: qnet.apply(target_params, o),
+            batch.get("discount", discount)))
         q = qnet.apply(q_params, batch["obs"])
         idx = batch["action"][:, 0].astype(jnp.int32)
         q_a = jnp.take_along_axis(q, idx[:, None], axis=-1)[:, 0]

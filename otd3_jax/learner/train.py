@@ -152,7 +152,12 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         store_dim = 1
     else:
         actor, critic = Actor(hidden, A, view, prior, mix), TwinCritic(hidden, view)
-        critic_loss, actor_loss = L.make_td3_losses(actor, critic, lc.discount, lc.policy_noise, lc.noise_clip)
+        demo = None
+        if lc.demo != "none":
+            if not getattr(getattr(env, "layout", None), "guided", False):
+                raise ValueError(f"learner.demo={lc.demo!r} needs our env with env.path_hint=true")
+            demo = functools.partial(observation.hint_action, layout=env.layout)
+        critic_loss, actor_loss = L.make_td3_losses(actor, critic, lc.discount, lc.policy_noise, lc.noise_clip, demo)
         a_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.actor_lr))
         c_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.critic_lr))
         store_dim = A
@@ -190,6 +195,11 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
     def sample_local(buf, key, batch_size):
         k_i, k_h = jax.random.split(key)
         rows, cols = B.sample_indices(buf, k_i, batch_size)
+        if lc.n_step > 1:  # No relabelling (validate): scale, learn overrides as collisions, then sum.
+            steps = B.gather_steps(buf, rows, cols, lc.n_step)
+            steps = override_transitions(dict(steps, reward=steps["reward"] * lc.reward_scale),
+                                         lc.override_reward, lc.reward_scale)
+            return dict(L.n_step_batch(steps, lc.discount), relabelled=jnp.zeros((batch_size,), bool))
         batch = B.gather(buf, rows, cols)
         batch = relabel_batch(buf, rows, cols, batch, k_h, her or "none", cfg.her.k, fns, lc.reward_scale,
                               cfg.her.ratio)
@@ -209,6 +219,13 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
 
             return jax.shard_map(local, mesh=mesh, in_specs=(specs, P()), out_specs=P("data"))(buf, key)
 
+    def demo_weight(env_steps):
+        """() the demonstrator's weight in the actor loss after env_steps transitions."""
+        if lc.demo_decay == 0.0:
+            return jnp.float32(lc.demo_weight)
+        left = 1.0 - env_steps.astype(jnp.float32) / (lc.demo_decay * cfg.total_steps)
+        return lc.demo_weight * jnp.clip(left, 0.0, 1.0)
+
     def td3_update(ts: TrainState, key) -> tuple[TrainState, dict]:
         k_b, k_n = jax.random.split(key)
         batch = sample(ts.buffer, k_b)
@@ -219,7 +236,8 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
         updates = ts.updates + 1
 
         def delayed(_):  # Actor and target updates every policy_delay critic updates.
-            (a_loss, _), ga = jax.value_and_grad(actor_loss, has_aux=True)(ts.params["actor"], critic_p, batch)
+            (a_loss, _), ga = jax.value_and_grad(actor_loss, has_aux=True)(ts.params["actor"], critic_p, batch,
+                                                                          demo_weight(ts.env_steps))
             upd_a, a_opt = a_tx.update(ga, ts.opt["actor"], ts.params["actor"])
             actor_p = optax.apply_updates(ts.params["actor"], upd_a)
             target = {"actor": L.polyak(ts.target["actor"], actor_p, lc.tau),

@@ -1,0 +1,102 @@
+"""n-step targets and the demonstrator-regularised actor loss (issue 15), against hand-computed cases."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from otd3_jax.learner import buffer as B
+from otd3_jax.learner import losses as L
+from otd3_jax.learner.config import parse_overrides
+from otd3_jax.learner.train import override_transitions
+
+
+def _buffer(columns: int, steps: list[tuple[float, bool, bool]]) -> B.Buffer:
+    """One copy; step t stores obs = next_obs - 1 = t, action t, reward r, terminal, done."""
+    buf = B.init(1, columns, 1, 1, jnp.zeros((1, 2)))
+    z1, z2 = jnp.zeros((1,)), jnp.zeros((1, 2))
+    for t, (r, terminal, done) in enumerate(steps):
+        buf = B.insert(buf, jnp.full((1, 1), t), jnp.full((1, 1), t), jnp.array([r]), jnp.full((1, 1), t + 1.0),
+                       jnp.array([terminal]), jnp.array([done]), z1, z2, z2)
+    return buf
+
+
+def _nstep(buf, cols, n, gamma=0.5, override=None):
+    steps = B.gather_steps(buf, jnp.zeros(len(cols), jnp.int32), jnp.asarray(cols), n)
+    steps = override_transitions(steps, override, 1.0)
+    return {k: np.asarray(v) for k, v in L.n_step_batch(steps, gamma).items()}
+
+
+def test_n_step_sums_rewards_and_cuts_at_episode_ends():
+    # Episode 0: steps 0, 1 (1 ends in a collision or arrival: terminal). Episode 1: steps 2, 3 (3 is a
+    # time-out: done, not terminal). Episode 2: step 4, still running (nothing written after it).
+    buf = _buffer(8, [(1.0, False, False), (2.0, True, True), (3.0, False, False), (4.0, False, True),
+                      (5.0, False, False)])
+    b = _nstep(buf, [0, 1, 2, 3, 4], n=3)
+    np.testing.assert_allclose(b["reward"], [1 + 0.5 * 2, 2, 3 + 0.5 * 4, 4, 5])
+    np.testing.assert_array_equal(b["terminal"], [True, True, False, False, False])
+    np.testing.assert_allclose(b["next_obs"][:, 0], [2, 2, 4, 4, 5])  # Step m-1's next_obs.
+    np.testing.assert_allclose(b["discount"], [0.25, 0.5, 0.25, 0.5, 0.5])
+    np.testing.assert_allclose(b["obs"][:, 0], [0, 1, 2, 3, 4])
+    one = _nstep(buf, [0, 2], n=1)  # n = 1 is the stored transition.
+    np.testing.assert_allclose(one["reward"], [1, 3])
+    np.testing.assert_allclose(one["discount"], [0.5, 0.5])
+
+
+def test_n_step_within_a_long_episode_uses_n_steps_and_never_wraps_into_old_columns():
+    # One episode of 6 steps in a ring of 4 columns: column c holds steps c + 4 (c < 2) or c (c >= 2).
+    # The newest is step 5 in column 1; columns 2, 3 hold older steps 2, 3 of the SAME episode, which
+    # must not be read as what followed step 5.
+    buf = _buffer(4, [(float(t + 1), False, False) for t in range(6)])
+    b = _nstep(buf, [2, 0, 1], n=3)  # Steps 2 (followed by 3, 4), 4 (by 5 only), 5 (newest).
+    np.testing.assert_allclose(b["reward"], [3 + 0.5 * 4 + 0.25 * 5, 5 + 0.5 * 6, 6])
+    np.testing.assert_allclose(b["discount"], [0.125, 0.25, 0.5])
+    np.testing.assert_allclose(b["next_obs"][:, 0], [5, 6, 6])
+
+
+def test_n_step_learns_a_safety_override_as_the_collision_it_prevented():
+    # Step 1 was overridden by the filter: with override_reward it becomes terminal, reward -10.
+    buf = B.init(1, 8, 1, 1, jnp.zeros((1, 2)))
+    z1, z2 = jnp.zeros((1,)), jnp.zeros((1, 2))
+    for t, ov in enumerate([False, True, False]):
+        buf = B.insert(buf, jnp.full((1, 1), t), jnp.zeros((1, 1)), jnp.array([1.0]), jnp.full((1, 1), t + 1.0),
+                       jnp.array([False]), jnp.array([False]), z1, z2, z2, overridden=jnp.array([ov]))
+    b = _nstep(buf, [0], n=3, override=-10.0)
+    np.testing.assert_allclose(b["reward"], [1 + 0.5 * -10])
+    assert b["terminal"][0] and b["discount"][0] == pytest.approx(0.25)
+
+
+def test_demo_loss_pulls_the_action_towards_the_demonstrator_and_zero_weight_is_td3():
+    q = jnp.array([-4.0, -2.0])
+    a, demo = jnp.array([[0.0, 0.0], [1.0, 0.0]]), jnp.array([[1.0, 0.0], [1.0, 0.0]])
+    # -mean Q / mean |Q| = 1, plus w * mean ||a - demo||^2 = w * 0.5.
+    assert float(L.demo_actor_loss(q, a, demo, 0.0)) == pytest.approx(1.0)
+    assert float(L.demo_actor_loss(q, a, demo, 2.0)) == pytest.approx(2.0)
+    g = jax.grad(lambda x: L.demo_actor_loss(jax.lax.stop_gradient(q), x, demo, 1.0))(a)
+    np.testing.assert_allclose(g, [[-1.0, 0.0], [0.0, 0.0]])  # d/da of 0.5 * mean_B sum (a - d)^2 * 2.
+
+
+def test_bad_n_step_and_demo_values_are_refused_before_compiling():
+    for bad, word in [(["learner.n_step=0"], "n_step"), (["learner.n_step=3", "her.strategy=final"], "her.strategy"),
+                      (["learner.demo=hint"], "path_hint=False"), (["learner.demo=plan"], "one of"),
+                      (["env.path_hint=true", "her.strategy=none", "learner.demo=hint", "algo=dqn"], "algo='dqn'"),
+                      (["learner.demo_weight=-1"], "demo_weight"), (["learner.demo_decay=2"], "demo_decay")]:
+        with pytest.raises(ValueError, match=word):
+            parse_overrides(bad)
+
+
+def test_a_demo_trained_actor_moves_towards_the_hint_follower():
+    """learner.demo=hint with n-step targets trains end to end; the actor's distance to the follower's
+    action (where the untrained actor outputs ~0: distance ~1) shrinks."""
+    from otd3_jax.env import observation
+    from otd3_jax.learner import train as T
+    from tests.test_learner_train import _filled, tiny
+
+    tr = T.make_trainer(tiny("env.path_hint=true", "her.strategy=none", "learner.demo=hint", "learner.demo_weight=10",
+                             "learner.n_step=3", "learner.updates_per_step=4"))
+    ts0 = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    ts = _filled(tr, 6)
+    obs = ts.env_state.obs
+    follower = observation.hint_action(obs, tr.env.layout)
+    gap = lambda p: float(jnp.mean(jnp.linalg.norm(tr.policy(p, obs) - follower, axis=-1)))  # noqa: E731
+    assert gap(ts0.params) > 0.9 and gap(ts.params) < 0.5 * gap(ts0.params)
