@@ -2,6 +2,7 @@
 
     python -m experiments.train                          # O-TD3 preset, CPU-sized default
     python -m experiments.train algo=td3 seed=1 num_envs=512 total_steps=2000000
+    python -m experiments.train preset=otd3-plus num_seeds=3  # a named preset (NAMED_PRESETS in config.py)
     python -m experiments.train learner.batch_size=256 env.num_beams=180 run_dir=runs/mine
     python -m experiments.train resume=runs/mine         # continue a run exactly, from its config.yaml
     python -m experiments.train resume=runs/mine total_steps=2000000   # ... for longer
@@ -11,7 +12,7 @@ config.yaml as the base: only total_steps, eval_every, eval_envs, eval_steps, ch
 checkpoint_buffer and progress may be given with it (`RESUME_OVERRIDES` in otd3_jax/learner/run.py
 says why); any other key is an error before anything compiles.
 
-Top-level keys: algo scenario eval_scenario seed num_seeds num_envs total_steps buffer_size
+Top-level keys: preset algo scenario eval_scenario seed num_seeds num_envs total_steps buffer_size
 learning_starts chunk_steps eval_every eval_envs eval_steps checkpoint_every checkpoint_buffer
 run_dir resume progress; nested groups: env.* learner.* her.* curriculum.* (see
 otd3_jax/learner/config.py for every key with its meaning). An unknown key or a bad value is an

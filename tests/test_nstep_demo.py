@@ -100,3 +100,11 @@ def test_a_demo_trained_actor_moves_towards_the_hint_follower():
     follower = observation.hint_action(obs, tr.env.layout)
     gap = lambda p: float(jnp.mean(jnp.linalg.norm(tr.policy(p, obs) - follower, axis=-1)))  # noqa: E731
     assert gap(ts0.params) > 0.9 and gap(ts.params) < 0.5 * gap(ts0.params)
+
+
+def test_temporal_smoothness_is_the_mean_squared_action_change():
+    a = jnp.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.5]])
+    b = jnp.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 0.5]])
+    assert float(L.temporal_smoothness(a, b)) == pytest.approx((4.0 + 0.0) / 2)
+    with pytest.raises(ValueError, match="smooth_weight"):
+        parse_overrides(["algo=dqn", "learner.smooth_weight=0.1"])

@@ -92,6 +92,9 @@ class LearnerConfig:
     demo: str = "none"
     demo_weight: float = 0.0
     demo_decay: float = 0.0
+    # Not in the paper: CAPS's temporal smoothness term in the actor loss (`losses.temporal_smoothness`),
+    # weight on mean ||mu(s) - mu(s')||^2 (0 = off). A TD3 algo.
+    smooth_weight: float = 0.0
     # Safety-filter transitions (D6) are learned as the collision they prevented: this reward and
     # terminal. Without it a filtered policy never sees a collision and learns to push against
     # obstacles (measured: 70% of actions overridden, 0% success). None = learn them as executed.
@@ -285,6 +288,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
            f"'none' unless env.path_hint=true, env.action_mode='omni' and algo is otd3 or td3 (got "
            f"path_hint={cfg.env.path_hint}, action_mode={cfg.env.action_mode!r}, algo={cfg.algo!r})", L.demo)
     _check("learner.demo_weight", L.demo_weight >= 0, ">= 0", L.demo_weight)
+    _check("learner.smooth_weight", L.smooth_weight >= 0 and (L.smooth_weight == 0 or cfg.algo != "dqn"),
+           ">= 0, and 0 with algo=dqn (no actor)", L.smooth_weight)
     _check("learner.demo_decay", 0.0 <= L.demo_decay <= 1.0, "in [0, 1]", L.demo_decay)
     _check("learner.prior_mix", 0.0 < L.prior_mix < 1.0, "in (0, 1)", L.prior_mix)
     _check("curriculum.first_fraction", 0.0 <= cfg.curriculum.first_fraction <= 1.0, "in [0, 1]",
@@ -317,13 +322,36 @@ def merge_overrides(base: Any, pairs: list[str], what: str = "override") -> Any:
         raise ValueError(f"bad {what}{f' for {key!r}' if key else ''}: {msg}") from None
 
 
+# Named presets beyond the three algorithms: overrides on an algorithm's preset (`preset=<name>` on
+# the command line; later overrides win). Not the paper's method: `otd3` stays its reproduction.
+NAMED_PRESETS: dict[str, list[str]] = {
+    # O-TD3's learner (the paper's hyperparameters, safety filter) trained to beat the planner on unseen
+    # maps: the path hint observed (0.4 m clear of geometry), the evasive filter looking 4 actions (1 s)
+    # ahead at pedestrians, a new procedural layout at every respawn beside the crowded and rooms
+    # layouts, 5-step TD targets, and the actor regularised towards the hint follower at training time
+    # (TD3+BC's form; its network alone acts). docs/experiments.md has the evidence for each.
+    "otd3-plus": ["algo=otd3", "env.safety_fallback=evade", "env.safety_horizon=4", "env.path_hint=true",
+                  "env.path_clearance=0.4", "env.reward.near_threshold=0.4", "her.strategy=none",
+                  "scenario=procgen+train-crowded+train-rooms", "eval_scenario=procgen-dev", "curriculum.enabled=false",
+                  "learner.n_step=5", "learner.demo=hint", "learner.demo_weight=0.5", "total_steps=1280000",
+                  "eval_every=10", "checkpoint_every=10", "checkpoint_buffer=false"],
+}
+
+
 def parse_overrides(overrides: list[str]) -> TrainConfig:
-    """Build a TrainConfig from Hydra-style `key=value` overrides (`algo=` picks the preset).
+    """Build a TrainConfig from Hydra-style `key=value` overrides (`algo=` picks the algorithm's preset;
+    `preset=<name>` a `NAMED_PRESETS` entry, whose overrides come first).
 
     Raises:
-      ValueError: malformed override, unknown key, wrong type or out-of-range value.
+      ValueError: malformed override, unknown key or preset, wrong type or out-of-range value.
     """
     _check_form(overrides, "override")
+    named = [o.split("=", 1)[1] for o in overrides if o.split("=", 1)[0] == "preset"]
+    overrides = [o for o in overrides if o.split("=", 1)[0] != "preset"]
+    if named:
+        if named[-1] not in NAMED_PRESETS:
+            raise ValueError(f"preset={named[-1]!r} is invalid: must be one of {tuple(NAMED_PRESETS)}")
+        overrides = [*NAMED_PRESETS[named[-1]], *overrides]
     algo = "otd3"
     for o in overrides:
         k, v = o.split("=", 1)

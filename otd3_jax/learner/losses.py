@@ -36,6 +36,12 @@ def demo_actor_loss(q: jax.Array, action: jax.Array, demo_action: jax.Array, wei
     return -lam * jnp.mean(q) + weight * jnp.mean(jnp.sum((action - demo_action) ** 2, -1))
 
 
+def temporal_smoothness(action: jax.Array, next_action: jax.Array) -> jax.Array:
+    """CAPS's temporal smoothness penalty (Mysore et al. 2021): mean ||mu(s_t) - mu(s_t+1)||^2 over the
+    batch, actions (B, A). Penalises the jumps between the action bounds that TD3 policies make."""
+    return jnp.mean(jnp.sum((action - next_action) ** 2, -1))
+
+
 def n_step_batch(steps: dict, discount: float) -> dict:
     """n-step transitions (B, ...) from runs of stored steps (B, n, ...) (`buffer.gather_steps`: valid
     (B, n) bool; rewards already scaled, safety overrides already terminal):
@@ -44,8 +50,8 @@ def n_step_batch(steps: dict, discount: float) -> dict:
 
     m = the steps up to the first terminal one, within the valid run (the same episode, written): a
     time-out ends the run without a terminal, so the target bootstraps from its true last observation.
-    Returns the first step's obs, action, overridden; reward R; terminal, next_obs of step m-1;
-    `discount` gamma^m (B,)."""
+    Returns the first step's obs, action, overridden and next_obs (as `step_next_obs`); reward R;
+    terminal, next_obs of step m-1; `discount` gamma^m (B,)."""
     valid, term = steps["valid"], steps["terminal"]
     n = valid.shape[1]
     terminal_before = jnp.cumsum(term, axis=1) - term  # Terminal steps strictly before step k.
@@ -57,16 +63,18 @@ def n_step_batch(steps: dict, discount: float) -> dict:
     return dict(obs=steps["obs"][:, 0], action=steps["action"][:, 0], overridden=steps["overridden"][:, 0],
                 reward=jnp.sum(jnp.where(inc, steps["reward"] * g, 0.0), axis=1),
                 terminal=term[rows, last], next_obs=steps["next_obs"][rows, last],
-                discount=discount ** m.astype(jnp.float32))
+                discount=discount ** m.astype(jnp.float32), step_next_obs=steps["next_obs"][:, 0])
 
 
-def make_td3_losses(actor, critic, discount: float, policy_noise: float, noise_clip: float, demo: Callable | None = None):
+def make_td3_losses(actor, critic, discount: float, policy_noise: float, noise_clip: float,
+                    demo: Callable | None = None, smooth_weight: float = 0.0):
     """Returns (critic_loss, actor_loss) closures over the flax modules.
 
     critic_loss(critic_params, target_actor_params, target_critic_params, batch, key) -> (loss, aux);
       a batch with `discount` (B,) (n-step) uses it in place of `discount`.
     actor_loss(actor_params, critic_params, batch, demo_weight) -> (loss, aux): TD3's, or with a
-      demonstrator `demo` (obs (B, D) -> actions (B, A)) `demo_actor_loss`.
+      demonstrator `demo` (obs (B, D) -> actions (B, A)) `demo_actor_loss`; plus smooth_weight *
+      `temporal_smoothness` when smooth_weight > 0.
     """
 
     def critic_loss(critic_params, target_actor_params, target_critic_params, batch: dict, key):
@@ -82,9 +90,11 @@ def make_td3_losses(actor, critic, discount: float, policy_noise: float, noise_c
     def actor_loss(actor_params, critic_params, batch: dict, demo_weight=0.0):
         a = actor.apply(actor_params, batch["obs"])
         q1, _ = critic.apply(critic_params, batch["obs"], a)
-        if demo is None:
-            return -jnp.mean(q1), {}
-        return demo_actor_loss(q1, a, demo(batch["obs"]), demo_weight), {}
+        loss = -jnp.mean(q1) if demo is None else demo_actor_loss(q1, a, demo(batch["obs"]), demo_weight)
+        if smooth_weight:  # CAPS's temporal term: the action one stored step later.
+            a_next = actor.apply(actor_params, batch.get("step_next_obs", batch["next_obs"]))
+            loss = loss + smooth_weight * temporal_smoothness(a, a_next)
+        return loss, {}
 
     return critic_loss, actor_loss
 

@@ -157,7 +157,8 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
             if not getattr(getattr(env, "layout", None), "guided", False):
                 raise ValueError(f"learner.demo={lc.demo!r} needs our env with env.path_hint=true")
             demo = functools.partial(observation.hint_action, layout=env.layout)
-        critic_loss, actor_loss = L.make_td3_losses(actor, critic, lc.discount, lc.policy_noise, lc.noise_clip, demo)
+        critic_loss, actor_loss = L.make_td3_losses(actor, critic, lc.discount, lc.policy_noise, lc.noise_clip, demo,
+                                                    lc.smooth_weight)
         a_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.actor_lr))
         c_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.critic_lr))
         store_dim = A
