@@ -1,0 +1,224 @@
+"""Run an exported otd3_jax policy with NumPy alone: no JAX, no Flax, no otd3_jax.
+
+`python -m experiments.export format=numpy out=policy.npz` writes `policy.npz` (weights and the
+metadata JSON), `policy.json` (the same metadata) and a copy of this file, `otd3_runtime.py`, next
+to them. This module imports only `json` and `numpy`, so it is the one file a robot needs:
+
+    from otd3_runtime import Policy
+    policy = Policy.load("policy.npz")
+    obs = policy.observation(position=(x, y), heading=th, velocity=(vx, vy), omega=w, wheels=wh,
+                             ranges=scan, goal=(gx, gy))          # + waypoint=, path_length= with a path hint
+    action = policy(obs)                                           # (A,) in [-1, 1]
+    body_twist, wheel_speeds = policy.command(action)              # m/s, m/s, rad/s (robot frame); rad/s
+
+The forward pass is `otd3_jax.learner.networks` written in NumPy (float32, as the JAX policy runs):
+Dense -> LayerNorm (Flax's: fast variance max(0, E[x^2] - E[x]^2), eps 1e-6) -> ReLU per hidden
+layer, a Dense output, then tanh (TD3 / O-TD3 actor; with a path-hint prior, see `Policy.__call__`)
+or argmax over the twist table (DQN). Metadata keys: docs/deploy.md.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+FORMAT = "otd3_jax-policy"
+FORMAT_VERSION = 1
+
+
+def layer_norm(x: np.ndarray, scale: np.ndarray, bias: np.ndarray, eps: float) -> np.ndarray:
+    """Flax `nn.LayerNorm` over the last axis (use_fast_variance=True, the default). (..., H) -> (..., H)."""
+    mu = np.mean(x, axis=-1, keepdims=True)
+    mu2 = np.mean(x * x, axis=-1, keepdims=True)
+    var = np.maximum(np.float32(0.0), mu2 - mu * mu)
+    mul = (np.float32(1.0) / np.sqrt(var + np.float32(eps))) * scale
+    return (x - mu) * mul + bias
+
+
+def mlp(x: np.ndarray, weights: dict[str, np.ndarray], num_hidden: int, eps: float) -> np.ndarray:
+    """`networks.MLP`: ReLU(LayerNorm(Dense)) per hidden layer, then a Dense output. (..., I) -> (..., O)."""
+    for i in range(num_hidden):
+        x = x @ weights[f"dense{i}_kernel"] + weights[f"dense{i}_bias"]
+        x = np.maximum(layer_norm(x, weights[f"norm{i}_scale"], weights[f"norm{i}_bias"], eps), np.float32(0.0))
+    return x @ weights[f"dense{num_hidden}_kernel"] + weights[f"dense{num_hidden}_bias"]
+
+
+def egocentric(obs: np.ndarray, layout: dict) -> np.ndarray:
+    """`observation.egocentric`: the robot-frame part of observations (..., D) -> (..., D - 6).
+
+    Kept: the velocity rotated into the robot frame (2), omega, wheel speeds, collision flag, lidar
+    (and history), path hint, goal distance, cos e, sin e. Dropped: position, heading, goal x, y.
+    """
+    h, v, om, w, g = (layout[k] for k in ("heading", "velocity", "omega", "wheels", "goal_block"))
+    c, s = obs[..., h[0]:h[0] + 1], obs[..., h[0] + 1:h[0] + 2]
+    vx, vy = obs[..., v[0]:v[0] + 1], obs[..., v[0] + 1:v[0] + 2]
+    body = [c * vx + s * vy, c * vy - s * vx]  # R(-heading) @ (vx, vy).
+    return np.concatenate([*body, obs[..., om:om + 1], obs[..., w[0]:g[0]], obs[..., g[0] + 2:]], -1)
+
+
+def hint_action(obs: np.ndarray, layout: dict) -> np.ndarray:
+    """`observation.hint_action`: full speed towards the path hint's waypoint, no rotation. (..., D) -> (..., 3)."""
+    g = layout["guide"][0]
+    c, s = obs[..., g], obs[..., g + 1]
+    return np.stack([c, s, np.zeros_like(c)], -1)
+
+
+def wrap_angle(a):
+    """Wrap to [-pi, pi), as the env does."""
+    return (np.asarray(a, np.float64) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+class Policy:
+    """An exported deterministic policy: `policy(obs (..., D)) -> action (..., A)` in [-1, 1]."""
+
+    def __init__(self, weights: dict[str, np.ndarray], metadata: dict):
+        if metadata.get("format") != FORMAT or metadata.get("format_version") != FORMAT_VERSION:
+            raise ValueError(f"not an {FORMAT} v{FORMAT_VERSION} export (format={metadata.get('format')!r}, "
+                             f"format_version={metadata.get('format_version')!r})")
+        self.weights = {k: np.asarray(v, np.float32) for k, v in weights.items()}
+        self.metadata = metadata
+        self.network = metadata["network"]
+        self.layout = metadata["observation"]["layout"]
+        self.obs_size = int(metadata["observation"]["size"])
+        self.action_size = int(metadata["action"]["size"])
+
+    @classmethod
+    def load(cls, path: str) -> "Policy":
+        """Read an `.npz` written by `experiments.export` (never unpickles: allow_pickle=False)."""
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["metadata_json"]))
+            weights = {k: z[k] for k in z.files if k != "metadata_json"}
+        return cls(weights, meta)
+
+    def _logits(self, obs: np.ndarray) -> np.ndarray:
+        x = egocentric(obs, self.layout) if self.network["view"] == "egocentric" else obs
+        return mlp(x, self.weights, len(self.network["hidden"]), self.network["layer_norm_epsilon"])
+
+    def _checked(self, obs) -> np.ndarray:
+        obs = np.asarray(obs, np.float32)
+        if obs.shape[-1:] != (self.obs_size,):
+            raise ValueError(f"observation of shape {obs.shape}: the policy takes (..., {self.obs_size})")
+        return obs
+
+    def q_values(self, obs) -> np.ndarray:
+        """DQN only: Q(obs, .) over the twist table, (..., num_actions)."""
+        if self.network["type"] != "q_network":
+            raise ValueError(f"q_values: a {self.network['type']} has none (only a DQN's q_network)")
+        return self._logits(self._checked(obs))
+
+    def __call__(self, obs) -> np.ndarray:
+        """Deterministic action (..., A) in [-1, 1] for observations (..., D), float32.
+
+        Actor (`networks.Actor`): tanh(MLP(obs)); with the path-hint prior `hint`,
+        tanh(MLP(obs) + prior_gain * hint(obs)); with `hint-mix`, (1 - mix) * hint(obs) + mix * tanh(MLP(obs)).
+        Q-network: the twist table's row of the largest Q-value (first one on ties, as jnp.argmax).
+        """
+        obs = self._checked(obs)
+        logits = self._logits(obs)
+        net = self.network
+        if net["type"] == "q_network":
+            return self.weights["twist_table"][np.argmax(logits, axis=-1)]
+        if net["prior"] == "none":
+            return np.tanh(logits)
+        prior = hint_action(obs, self.layout)
+        if net["prior"] == "hint-mix":
+            mix = np.float32(net["prior_mix"])
+            return (np.float32(1.0) - mix) * prior + mix * np.tanh(logits)
+        return np.tanh(logits + np.float32(net["prior_gain"]) * prior)
+
+    # ------------------------------------------------------------------ on the robot
+    def pool(self, ranges) -> np.ndarray:
+        """The observation's lidar sectors (L,) in metres from a raw scan (num_beams,) in metres.
+
+        Beam i must point at 2*pi*i/num_beams rad from the robot's +x axis, counter-clockwise;
+        NaN, inf and returns beyond max_range count as max_range, negatives as 0; sectors are the
+        minimum over consecutive groups of num_beams / bins beams.
+        """
+        lid = self.metadata["observation"]["lidar"]
+        r = np.asarray(ranges, np.float64)
+        if r.shape[-1:] != (lid["num_beams"],):
+            raise ValueError(f"scan of shape {r.shape}: the policy needs {lid['num_beams']} beams "
+                             f"(resample the sensor to the angles in metadata['observation']['lidar'])")
+        r = np.clip(np.nan_to_num(r, nan=lid["max_range"], posinf=lid["max_range"]), 0.0, lid["max_range"])
+        bins = lid["bins"] or lid["num_beams"]
+        return r.reshape(*r.shape[:-1], bins, lid["num_beams"] // bins).min(-1)
+
+    def observation(self, *, position, heading, velocity, omega, wheels, ranges, goal, collided: bool = False,
+                    history=None, waypoint=None, path_length=None) -> np.ndarray:
+        """One observation (D,) float32 in the layout the policy was trained on.
+
+        Args (SI units, one frame `world` for position, velocity, goal and waypoint, e.g. map or odom):
+          position: (2,) m; heading: rad; velocity: (2,) executed m/s in the world frame;
+          omega: rad/s; wheels: (3,) wheel speeds rad/s (omni; the last executed command will do);
+          ranges: (num_beams,) raw scan in metres (see `pool`); goal: (2,) m;
+          collided: the env's collision flag (0 on a robot that is still driving);
+          history: (lidar_history, L) previous *pooled* scans in metres, newest first (lidar_history > 0);
+          waypoint: (2,) m and path_length: m, the path hint's aim and path cost left (path_hint only).
+        """
+        meta, lay = self.metadata, self.layout
+        sc = meta["observation"]["scales"]
+        lid = meta["observation"]["lidar"]
+        x, y = (float(v) for v in position)
+        beams = self.pool(ranges)
+        if lid["history"]:
+            if history is None:
+                raise ValueError(f"lidar_history={lid['history']}: pass history=(H, L) previous pooled scans")
+            beams = np.concatenate([beams, np.asarray(history, np.float64).reshape(-1)])
+
+        def bearing(px, py):
+            e = wrap_angle(np.arctan2(py - y, px - x) - heading)
+            return np.cos(e), np.sin(e)
+
+        parts = [[x / sc["position"], y / sc["position"]],
+                 [velocity[0] / sc["velocity"], velocity[1] / sc["velocity"]], [omega / sc["omega"]],
+                 [np.cos(heading), np.sin(heading)], list(np.asarray(wheels, np.float64) / sc["wheels"]),
+                 [1.0 if collided else 0.0], list(beams / lid["max_range"])]
+        if lay["guide"][1] > lay["guide"][0]:
+            if waypoint is None or path_length is None:
+                raise ValueError("this policy observes a path hint: pass waypoint=(x, y) and path_length=m "
+                                 "(docs/deploy.md, 'Path hint')")
+            parts.append([*bearing(*waypoint), path_length / sc["position"]])
+        gx, gy = (float(v) for v in goal)
+        parts.append([gx / sc["position"], gy / sc["position"], np.hypot(gx - x, gy - y) / sc["position"],
+                      *bearing(gx, gy)])
+        obs = np.concatenate([np.asarray(p, np.float64) for p in parts]).astype(np.float32)
+        assert obs.shape == (self.obs_size,), (obs.shape, self.obs_size)
+        return obs
+
+    def command(self, action) -> tuple[np.ndarray, np.ndarray]:
+        """(body twist (..., 3) vx, vy m/s and omega rad/s in the robot frame, wheel speeds (..., 3) rad/s).
+
+        What the env executes for `action` (`kinematics.execute`): clip to [-1, 1], scale by the
+        velocity bounds (unicycle: vy = 0), inverse kinematics, scale all three wheels together so
+        none exceeds the wheel limit, forward kinematics. Send the twist (e.g. geometry_msgs/Twist)
+        or the wheel speeds; the safety filter the policy trained with is not part of this.
+        """
+        act = self.metadata["action"]
+        a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
+        if act["mode"] == "omni":
+            body = a * np.asarray(act["scale"], np.float64)
+        else:
+            body = np.stack([a[..., 0] * act["scale"][0], np.zeros_like(a[..., 0]), a[..., 1] * act["scale"][1]], -1)
+        kin = act["kinematics"]
+        wheels = body @ np.asarray(kin["inverse_matrix"]).T
+        peak = np.max(np.abs(wheels), axis=-1, keepdims=True)
+        wheels = wheels * np.minimum(1.0, kin["wheel_limit"] / np.maximum(peak, 1e-9))
+        return wheels @ np.asarray(kin["forward_matrix"]).T, wheels
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python otd3_runtime.py policy.npz obs.npy out.npy`: actions for saved observations (N, D)."""
+    import sys
+
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 3:
+        print("usage: python otd3_runtime.py POLICY.npz OBS.npy OUT.npy", file=sys.stderr)
+        return 2
+    policy = Policy.load(args[0])
+    np.save(args[2], policy(np.load(args[1], allow_pickle=False)), allow_pickle=False)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
