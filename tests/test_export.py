@@ -1,0 +1,213 @@
+"""Exported policies (ONNX and NumPy) act as the JAX policy on observations from real rollouts.
+
+The observations: 16 copies of pretrained/otd3-path-mix (seed 0) driving in eval-2 for 63 steps
+(1,008 observations, with the path hint). Policies without the hint take the same observations
+with the 3 hint entries removed: what a hint-free env would observe in those states (the layout
+is otherwise the same).
+"""
+
+import functools
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from otd3_jax import env as E
+from otd3_jax import export
+from otd3_jax.env import kinematics, observation, planner
+from otd3_jax.env.observation import ObsLayout
+from otd3_jax.learner import config as C
+from otd3_jax.learner.networks import Actor, QNetwork
+from otd3_jax.learner.run import load_policy, policy_config, save_policy
+from experiments import export as export_cmd
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PRETRAINED = os.path.join(ROOT, "pretrained")
+TOL = 1e-5
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    """(observations (1008, 59) with the hint, states of the last step, env) from a pretrained policy."""
+    params, cfg, policy = load_policy(os.path.join(PRETRAINED, "otd3-path-mix"))
+    p0 = jax.tree.map(lambda x: x[0], params)
+    env = E.make("eval-2", share_with=("eval-2",), **C.env_kwargs(cfg))
+    step = jax.jit(lambda st: env.step_batch(st, policy(p0, st.obs)))  # Held once: one compile.
+    st = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(5), 16))
+    obs = [np.asarray(st.obs)]
+    for _ in range(62):
+        st = step(st)
+        obs.append(np.asarray(st.obs))
+    return np.concatenate(obs), st, env
+
+
+def _without_hint(obs: np.ndarray) -> np.ndarray:
+    g = ObsLayout(40, 0, True).guide
+    return np.delete(obs, np.arange(g.start, g.stop), axis=1)
+
+
+def _runtime(folder: str):
+    """The exported otd3_runtime.py, imported from its file (as a robot would)."""
+    spec = importlib.util.spec_from_file_location(f"otd3_runtime_{abs(hash(folder))}", os.path.join(folder, "otd3_runtime.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def synthetic_dir(tmp_path_factory):
+    """A one-seed policy with the egocentric view and the `hint` prior (no pretrained one has both),
+    its weights drawn at full scale so that every output matters."""
+    cfg = policy_config(os.path.join(PRETRAINED, "otd3-path-mid"))
+    cfg = C.validate(C.merge_overrides(cfg, ["num_seeds=1", "learner.egocentric=true", "learner.action_prior=hint"]))
+    lay = ObsLayout(40, 0, True)
+    actor = Actor(tuple(cfg.learner.hidden), 3, functools.partial(observation.egocentric, layout=lay),
+                  functools.partial(observation.hint_action, layout=lay))
+    p = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, lay.size)))
+    leaves, tree = jax.tree.flatten(p)
+    keys = jax.random.split(jax.random.PRNGKey(1), len(leaves))
+    p = jax.tree.unflatten(tree, [jax.random.normal(k, x.shape) / np.sqrt(x.shape[0] if x.ndim == 2 else 4.0)
+                                  for k, x in zip(keys, leaves)])
+    run = tmp_path_factory.mktemp("synthetic")
+    save_policy(str(run), {"actor": p}, cfg)
+    return str(run)
+
+
+CASES = {  # name -> (policy folder, observations with the hint?)
+    "otd3": ("otd3", False),
+    "dqn": ("dqn", False),
+    "otd3-path-mid": ("otd3-path-mid", True),
+    "otd3-path-mix": ("otd3-path-mix", True),  # hint-mix prior
+    "egocentric+hint": (None, True),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_numpy_and_onnx_equal_the_jax_policy(case, rollout, synthetic_dir, tmp_path):
+    folder, hinted = CASES[case]
+    run_dir = synthetic_dir if folder is None else os.path.join(PRETRAINED, folder)
+    obs = rollout[0] if hinted else _without_hint(rollout[0])
+    assert obs.shape[0] >= 1000
+    ex = export.load(run_dir, 0)
+    ref = np.asarray(jax.jit(ex.policy)(ex.params, obs))
+    npz, js, runtime = export.write_numpy(ex, str(tmp_path / "policy.npz"))
+    rt = _runtime(str(tmp_path))
+    pol = rt.Policy.load(npz)
+    meta = json.load(open(js))
+    assert meta == pol.metadata and meta["observation"]["size"] == obs.shape[1]
+    assert [e["index"] for e in meta["observation"]["entries"]] == list(range(obs.shape[1]))
+    out = pol(obs)
+    if ex.metadata["algo"] == "dqn":
+        hidden = tuple(ex.metadata["network"]["hidden"])
+        q_ref = np.asarray(QNetwork(hidden, 27).apply(ex.params["q"], obs))
+        np.testing.assert_allclose(pol.q_values(obs), q_ref, rtol=TOL, atol=TOL)
+        top2 = np.sort(q_ref, -1)[:, -2:]
+        clear = top2[:, 1] - top2[:, 0] > 1e-4  # Near-ties may pick either twist.
+        assert clear.mean() > 0.99
+        np.testing.assert_array_equal(out[clear], ref[clear])
+    else:
+        np.testing.assert_allclose(out, ref, rtol=0, atol=TOL)
+        assert np.abs(ref).max() > 0.5  # The comparison is not between near-zero outputs.
+
+    ort = pytest.importorskip("onnxruntime")
+    onnx_path, _ = export.write_onnx(ex, str(tmp_path / "policy.onnx"))
+    sess = ort.InferenceSession(onnx_path, providers=["CPUExecutionProvider"])
+    assert json.loads(sess.get_modelmeta().custom_metadata_map["otd3_jax"]) == meta
+    got = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, {"obs": obs})))
+    if ex.metadata["algo"] == "dqn":
+        np.testing.assert_allclose(got["q_values"], q_ref, rtol=TOL, atol=TOL)
+        np.testing.assert_array_equal(got["action"][clear], ref[clear])
+    else:
+        np.testing.assert_allclose(got["action"], ref, rtol=0, atol=TOL)
+
+
+def test_jax2onnx_engine_equals_the_jax_policy(rollout, tmp_path):
+    pytest.importorskip("jax2onnx")  # Optional: not installable beside orbax-checkpoint >= 0.12 (docs/deploy.md).
+    ort = pytest.importorskip("onnxruntime")
+    ex = export.load(os.path.join(PRETRAINED, "otd3-path-mix"), 1)
+    obs = rollout[0]
+    path, _ = export.write_onnx(ex, str(tmp_path / "j.onnx"), engine="jax2onnx")
+    sess = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+    got = sess.run(None, {sess.get_inputs()[0].name: obs})[0]
+    np.testing.assert_allclose(got, np.asarray(ex.policy(ex.params, obs)), rtol=0, atol=TOL)
+
+
+BLOCKER = """
+import sys
+for name in ("jax", "jaxlib", "flax", "optax", "brax", "otd3_jax"):
+    sys.modules[name] = None  # `import jax` now raises ImportError.
+try:
+    import jax  # noqa: F401
+    raise SystemExit("jax was importable")
+except ImportError:
+    pass
+sys.path.insert(0, sys.argv[1])
+import otd3_runtime
+sys.exit(otd3_runtime.main(sys.argv[2:]))
+"""
+
+
+def test_numpy_runtime_runs_without_jax(rollout, tmp_path):
+    ex = export.load(os.path.join(PRETRAINED, "otd3-path-mid"), 2)
+    npz, _, _ = export.write_numpy(ex, str(tmp_path / "mid.npz"))
+    obs = rollout[0]
+    np.save(tmp_path / "obs.npy", obs)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    res = subprocess.run([sys.executable, "-c", BLOCKER, str(tmp_path), npz, str(tmp_path / "obs.npy"),
+                          str(tmp_path / "act.npy")], cwd=str(tmp_path), env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stderr
+    np.testing.assert_allclose(np.load(tmp_path / "act.npy"), np.asarray(ex.policy(ex.params, obs)), rtol=0, atol=TOL)
+
+
+def test_runtime_observation_and_command_match_the_env(rollout, tmp_path):
+    """`Policy.observation` from the state's physical quantities equals the env's observation, and
+    `Policy.command` equals `kinematics.execute`."""
+    _, st, env = rollout
+    ex = export.load(os.path.join(PRETRAINED, "otd3-path-mix"), 0)
+    export.write_numpy(ex, str(tmp_path / "p.npz"))
+    pol = _runtime(str(tmp_path)).Policy.load(str(tmp_path / "p.npz"))
+    es = jax.device_get(st.pipeline_state)
+    aim, length = jax.device_get(jax.vmap(lambda s: planner.waypoint(s.path_field, s.scene, s.pose[:2], s.goal,
+                                                                    env.params))(st.pipeline_state))
+    obs = np.asarray(st.obs)
+    for i in range(obs.shape[0]):
+        built = pol.observation(position=es.pose[i, :2], heading=es.pose[i, 2], velocity=es.twist[i, :2],
+                                omega=es.twist[i, 2], wheels=es.wheel_speeds[i], ranges=es.lidar[i], goal=es.goal[i],
+                                collided=bool(es.collided[i]), waypoint=aim[i], path_length=length[i])
+        np.testing.assert_allclose(built, obs[i], rtol=0, atol=TOL)
+    acts = np.random.default_rng(0).uniform(-1.5, 1.5, (64, 3)).astype(np.float32)
+    body, wheels = jax.device_get(jax.vmap(lambda a: kinematics.execute(a, env.params))(jnp.asarray(acts)))
+    got_body, got_wheels = pol.command(acts)
+    np.testing.assert_allclose(got_body, body, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got_wheels, wheels, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("args,message", [
+    ([], "run_dir= is required"),
+    (["run_dir=/no/such/dir", "format=onnx"], "run_dir='/no/such/dir' does not exist"),
+    (["run_dir=pretrained/otd3", "format=tflite"], "format='tflite' is invalid: must be one of ('onnx', 'numpy')"),
+    (["run_dir=pretrained/otd3"], "format='' is invalid: must be one of ('onnx', 'numpy')"),
+    (["run_dir=pretrained/otd3", "format=onnx", "engine=tf"], "engine='tf' is invalid: must be one of ('onnx', 'jax2onnx')"),
+    (["run_dir=pretrained/otd3", "format=numpy", "colour=red"], "colour"),
+    (["run_dir=pretrained/otd3", "format=numpy", "seed_index=3"], "seed_index=3 is invalid"),
+    (["run_dir=tests", "format=numpy"], "holds no policy"),
+])
+def test_bad_arguments_exit_2_with_a_clear_error(args, message, capsys, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    assert export_cmd.main(args) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_command_line_exit_status(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "experiments.export", "run_dir=pretrained/otd3", "format=tflite"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "PYTHONPATH": ROOT})
+    assert res.returncode == 2
+    assert "format='tflite' is invalid: must be one of ('onnx', 'numpy')" in res.stderr
