@@ -3,17 +3,20 @@
     python -m experiments.benchmark run_dir=pretrained/otd3 split=dev
     python -m experiments.benchmark run_dir=pretrained/otd3-path-ahead split=test
     python -m experiments.benchmark run_dir=pretrained/otd3-path-ahead split=test policy=hint
+    python -m experiments.benchmark run_dir=pretrained/otd3-path-ahead split=dev policy=dwa
 
 Keys: run_dir (a run directory or a policy folder), split (dev | test, see `otd3_jax.splits`),
 policy (trained, or hint: the planner alone, driving at the path hint's waypoint under the run's env
-options), targets and copies (per fixed scenario and evaluation seed: 100 and 16), list_targets
+options; or dwa: the dynamic-window local planner `otd3_jax.dwa`, under the same options, heading for
+the hint's waypoint when the run has the hint, docs/baselines.md), targets and copies (per fixed scenario and evaluation seed: 100 and 16), list_targets
 (targets per layout of a layout list and evaluation seed: 25), out_dir (default
-eval/<policy folder>/benchmark-<split>[-hint]).
+eval/<policy folder>/benchmark-<split>[-hint|-dwa]).
 
 dev: evaluation seed 0 on eval-1/2/3 and the 32 procgen-dev layouts — for choosing.
 test: three held-out evaluation seeds on eval-1/2/3 and the 64 procgen-test layouts — for reporting.
 Writes <out_dir>/table.md, table.csv (a row per scenario, mean ± 95 % interval over training seeds,
-else over copies) and summary.json, and prints the table.
+else over copies), summary.json and distributions.png (per-attempt crowd metrics, box plots per
+scenario, `figures.crowd_distributions`), and prints the table.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from experiments import main_of
 class BenchmarkConfig:
     run_dir: str = ""
     split: str = "dev"
-    policy: str = "trained"  # trained | hint
+    policy: str = "trained"  # trained | hint | dwa
     targets: int = 100
     copies: int = 16
     list_targets: int = 25
@@ -49,8 +52,8 @@ def parse(argv: list[str]) -> BenchmarkConfig:
         raise ValueError(f"run_dir={cfg.run_dir!r} does not exist")
     if cfg.split not in SPLITS:
         raise ValueError(f"split={cfg.split!r} is invalid: must be one of {sorted(SPLITS)}")
-    if cfg.policy not in ("trained", "hint"):
-        raise ValueError(f"policy={cfg.policy!r} is invalid: must be 'trained' or 'hint'")
+    if cfg.policy not in ("trained", "hint", "dwa"):
+        raise ValueError(f"policy={cfg.policy!r} is invalid: must be 'trained', 'hint' or 'dwa'")
     for k in ("targets", "copies", "list_targets"):
         if getattr(cfg, k) < 1:
             raise ValueError(f"{k}={getattr(cfg, k)} is invalid: must be >= 1")
@@ -58,9 +61,9 @@ def parse(argv: list[str]) -> BenchmarkConfig:
 
 
 def default_out_dir(cfg: BenchmarkConfig) -> str:
-    """eval/<policy folder>/benchmark-<split>[-hint]: never inside the policy folder (pretrained/ stays clean)."""
+    """eval/<policy folder>/benchmark-<split>[-hint|-dwa]: never inside the policy folder (pretrained/ stays clean)."""
     name = os.path.basename(os.path.normpath(cfg.run_dir))
-    return os.path.join("eval", name, f"benchmark-{cfg.split}" + ("-hint" if cfg.policy == "hint" else ""))
+    return os.path.join("eval", name, f"benchmark-{cfg.split}" + ("" if cfg.policy == "trained" else f"-{cfg.policy}"))
 
 
 def run(cfg: BenchmarkConfig, log=print) -> dict:
@@ -71,10 +74,11 @@ def run(cfg: BenchmarkConfig, log=print) -> dict:
 
     split = SPLITS[cfg.split]
     res = evaluate_policy(cfg.run_dir, list(split.scenarios), cfg.targets, cfg.copies, seeds=split.seeds,
-                          scripted=cfg.policy == "hint", list_targets=cfg.list_targets, log=log)
+                          scripted="" if cfg.policy == "trained" else cfg.policy, list_targets=cfg.list_targets, log=log)
     tcfg, dt = res["_config"], res["_env"].params.dt
     rows = {name: summarize(res[name], dt) for name in split.scenarios}
-    name = os.path.basename(os.path.normpath(cfg.run_dir)) + (" (planner alone)" if cfg.policy == "hint" else "")
+    name = os.path.basename(os.path.normpath(cfg.run_dir)) + {"trained": "", "hint": " (planner alone)",
+                                                               "dwa": " (DWA)"}[cfg.policy]
     units = f"{tcfg.num_seeds} training seeds" if tcfg.num_seeds > 1 and cfg.policy == "trained" else "copies"
     title = (f"{name}, {cfg.split} split: evaluation seeds {list(split.seeds)}; eval-1/2/3 {cfg.copies} copies x "
              f"{cfg.targets} targets, layout lists one copy per layout x {cfg.list_targets} targets, per seed; "
@@ -86,6 +90,10 @@ def run(cfg: BenchmarkConfig, log=print) -> dict:
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump({"run_dir": cfg.run_dir, "split": cfg.split, "policy": cfg.policy, "seeds": list(split.seeds),
                    "rows": {k: {m: list(v) for m, v in r.items()} for k, r in rows.items()}}, f, indent=1)
+    from otd3_jax.figures import crowd_distributions
+
+    crowd_distributions({sc: {name: res[sc]} for sc in split.scenarios}, os.path.join(out_dir, "distributions.png"),
+                        title=title.split(":")[0])
     log(md)
     log(f"tables written under {out_dir}")
     return rows

@@ -10,7 +10,8 @@ seeds are refused: reported numbers come from `python -m experiments.benchmark s
 seed (evaluation seed, 0), out_dir (default eval/<policy folder name>: never inside the policy folder,
 so committed pretrained/ folders stay clean), gif (true: also a GIF per scenario),
 policy (trained, or hint: instead of the trained policy, drive at the path hint's waypoint under the
-run's env options, which need env.path_hint; the planner alone, without learning),
+run's env options, which need env.path_hint; the planner alone, without learning; or dwa: the
+dynamic-window local planner of `otd3_jax.dwa`, heading for the hint's waypoint when the run has it),
 and env.<option>=<value> to evaluate under other env options than the policy trained with (e.g.
 env.safety_fallback=evade, env.lidar_noise_std=0.02; the observation layout must stay the same, so
 num_beams, obs_bins, lidar_history, action_mode, path_hint and path_grid are refused).
@@ -29,7 +30,7 @@ from dataclasses import dataclass
 from experiments import command_args
 
 EVAL_SCENARIOS = ("eval-1", "eval-2", "eval-3")
-POLICIES = ("trained", "hint")
+POLICIES = ("trained", "hint", "dwa")
 
 
 @dataclass
@@ -41,7 +42,7 @@ class EvalConfig:
     seed: int = 0
     out_dir: str = ""
     gif: bool = False
-    policy: str = "trained"  # trained | hint (`otd3_jax.evaluate.hint_follower`).
+    policy: str = "trained"  # trained | hint (`otd3_jax.evaluate.hint_follower`) | dwa (`otd3_jax.dwa`).
     env: tuple[str, ...] = ()  # env.<option>=<value> pairs, applied to the policy's training config.
 
 
@@ -67,7 +68,7 @@ def parse(argv: list[str]) -> EvalConfig:
     if cfg.policy not in POLICIES:
         raise ValueError(f"policy={cfg.policy!r} is invalid: must be one of {POLICIES}")
     if cfg.gif and cfg.policy != "trained":
-        raise ValueError("gif=true renders the trained policy; drop it with policy=hint")
+        raise ValueError(f"gif=true renders the trained policy; drop it with policy={cfg.policy}")
     if cfg.gif and cfg.env:
         raise ValueError(f"gif=true renders with the trained env options; drop it or the env options {list(cfg.env)}")
     return cfg
@@ -84,12 +85,13 @@ def scenarios_of(name: str) -> list[str]:
 
 
 def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies: int = 16, seed: int = 0,
-                    log=print, env_overrides: tuple[str, ...] = (), scripted: bool = False,
+                    log=print, env_overrides: tuple[str, ...] = (), scripted: bool | str = False,
                     seeds: tuple[int, ...] | None = None, list_targets: int = 25) -> dict:
     """Run the protocol for the policy at `path` on each scenario.
 
     `env_overrides`: `env.<option>=<value>` pairs changing the env options the policy trained with.
-    `scripted`: run `hint_follower` under those env options instead of the trained policy (one unit).
+    `scripted`: run a scripted policy under those env options instead of the trained policy (one unit):
+    True or "hint" for `hint_follower`, "dwa" for the DWA baseline (`otd3_jax.dwa`).
     `seeds`: evaluation seeds (default `(seed,)`); their copies are pooled. A layout list
     (`procgen-dev`, `procgen-test`) runs one copy per layout for `list_targets` targets each.
     The fixed scenarios share one env; each layout list gets its own (its capacities are larger,
@@ -104,11 +106,12 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
 
     from otd3_jax import env as E
     from otd3_jax.env.scenarios import LAYOUT_LISTS
-    from otd3_jax.evaluate import Attempts, check_hint_follower, hint_follower, make_protocol
+    from otd3_jax.evaluate import Attempts, check_scripted, make_protocol, scripted_policy
     from otd3_jax.learner.config import env_kwargs, merge_overrides, validate
     from otd3_jax.learner.run import enable_compilation_cache, load_policy, policy_config
 
     enable_compilation_cache()
+    scripted = "hint" if scripted is True else (scripted or "")
     seeds = (seed,) if seeds is None else tuple(seeds)
     cfg = trained_cfg = policy_config(path)
     if env_overrides:  # Checked before anything loads or compiles.
@@ -119,14 +122,14 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
                                        "path_grid"}:
             raise ValueError(f"{sorted(changed)}: these change the observation or action the policy was trained on")
     if scripted:  # Before make: building the env already runs (and compiles) array code.
-        check_hint_follower(cfg.env.path_hint, cfg.env.action_mode)
+        check_scripted(scripted, cfg.env.path_hint, cfg.env.action_mode)
     fixed = [n for n in scenarios if n not in LAYOUT_LISTS]
     groups = ([fixed] if fixed else []) + [[n] for n in scenarios if n in LAYOUT_LISTS]
     envs = [E.make(group[0], share_with=tuple(group), **env_kwargs(cfg)) for group in groups]  # Bad options fail here.
     params, _, trained = (None, None, None) if scripted else load_policy(path)
     out: dict = {"_config": cfg, "_env": envs[0]}
     for group, env in zip(groups, envs):
-        policy = hint_follower(env) if scripted else trained  # The network does not depend on the env.
+        policy = scripted_policy(env, scripted) if scripted else trained  # The network does not depend on the env.
         for name in group:
             listed = name in LAYOUT_LISTS
             n_copies = len(env.scenario_layouts(name)) if listed else copies
@@ -159,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         res = evaluate_policy(cfg.run_dir, names, cfg.targets, cfg.copies, cfg.seed, env_overrides=cfg.env,
-                              scripted=cfg.policy == "hint")
+                              scripted="" if cfg.policy == "trained" else cfg.policy)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -167,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = cfg.out_dir or os.path.join("eval", os.path.basename(os.path.normpath(cfg.run_dir)))
     if cfg.policy == "hint":
         label = "hint follower"
+    elif cfg.policy == "dwa":
+        label = "DWA"
     else:
         label = f"{tcfg.algo}" + (f" ({tcfg.num_seeds} seeds)" if tcfg.num_seeds > 1 else "")
     label += "".join(f", {o}" for o in cfg.env)

@@ -7,9 +7,15 @@ finished its `targets` attempts, all copies in one compiled `lax.while_loop`.
 
 Per attempt the protocol records (`Attempts`, each (copies, targets)): the outcome, the actions
 taken, the path length, the straight-line start-to-goal distance, Σ|Δv| and Σ|Δω| between
-consecutive executed twists, and Σ|wheel speed|·dt. `summarize` turns them into the table's metrics,
-each with a 95 % interval over independent units (training seeds when there are several, else env
-copies): a Student-t interval of the unit means.
+consecutive executed twists, and Σ|wheel speed|·dt; and the crowd-navigation measurements of
+CrowdNav and the social-navigation literature (`crowd_step`, definitions in docs/metrics.md): actions
+taken with a pedestrian within DISCOMFORT_DIST (discomfort) or PERSONAL_SPACE (intrusion) of the
+robot, edge to edge; the attempt's smallest edge-to-edge distance; stalled actions (the robot moved
+less than STALL_SPEED · dt); and Σ|Δcourse|, the turning of the direction of travel (path
+irregularity = Σ|Δcourse| / path length). None of them changes an action or an outcome. `summarize`
+turns them into the table's metrics, each with a 95 % interval over independent units (training seeds
+when there are several, else env copies): a Student-t interval of the unit means; `attempt_values`
+gives the per-attempt values behind them (the figures' distributions).
 
     protocol = make_protocol(env, policy, targets=100, copies=16)
     attempts = protocol(params, jax.random.PRNGKey(0), env.scenario)   # jitted; vmap it over seeds
@@ -45,7 +51,19 @@ METRICS = (
     ("smooth_dv", "|Δv| m/s per action", "f4"),
     ("smooth_dw", "|Δω| rad/s per action", "f4"),
     ("energy_per_m", "Σ|wheel|·dt rad/m", "f2"),
+    # Crowd navigation (docs/metrics.md); rates are fractions of the actions of finished attempts.
+    ("discomfort_rate", "discomfort %", "pct"),
+    ("intrusion_rate", "intrusion %", "pct"),
+    ("min_ped_dist_m", "min ped. dist. m", "f2"),
+    ("stalled_rate", "stalled %", "pct"),
+    ("stalled_s", "stalled s / attempt", "f1"),
+    ("path_irregularity", "irregularity rad/m", "f2"),
 )
+
+# Edge-to-edge distances (m) between the robot's disc and a pedestrian's (robot_radius, ped_radius).
+DISCOMFORT_DIST = 0.2  # CrowdNav's discomfort distance ("danger" frequency).
+PERSONAL_SPACE = 0.5  # A personal-space intrusion.
+STALL_SPEED = 0.05  # m/s: an action that moved the robot less than STALL_SPEED * dt is stalled (10 % of v_max).
 
 
 class Attempts(NamedTuple):
@@ -58,6 +76,12 @@ class Attempts(NamedTuple):
     abs_dv: jax.Array  # Σ |Δ(vx, vy)| over the attempt's actions, m/s.
     abs_dw: jax.Array  # Σ |Δω|, rad/s.
     wheel_travel: jax.Array  # Σ_i Σ_t |wheel speed_i| · dt, rad.
+    # Crowd navigation (`crowd_step`); None in records made before them (their metrics are then NaN).
+    discomfort: jax.Array | None = None  # int32 actions with a pedestrian within DISCOMFORT_DIST.
+    intrusions: jax.Array | None = None  # int32 actions with a pedestrian within PERSONAL_SPACE.
+    min_ped_gap: jax.Array | None = None  # m, smallest edge-to-edge distance (inf: no pedestrian).
+    stalled: jax.Array | None = None  # int32 actions that moved less than STALL_SPEED * dt.
+    turning: jax.Array | None = None  # Σ |Δcourse|, rad, between consecutive moving actions.
 
 
 def _outcome(metrics: dict) -> jax.Array:
@@ -73,6 +97,41 @@ def _motion(prev_obs: jax.Array, next_obs: jax.Array, params) -> tuple[jax.Array
             jnp.linalg.norm(b["velocity"] - a["velocity"], axis=-1),
             jnp.abs(b["omega"] - a["omega"]),
             jnp.sum(jnp.abs(b["wheels"]), axis=-1) * params.dt)
+
+
+def ped_gap(position: jax.Array, peds, params) -> jax.Array:
+    """Edge-to-edge distance (m) from robot discs at `position` (..., 2) to the nearest pedestrian
+    disc of `peds` (fields (..., P, ...)): |centre gap| - robot_radius - ped_radius; inf without any. (...)"""
+    d = jnp.linalg.norm(peds.pos - position[..., None, :], axis=-1) - params.robot_radius - params.ped_radius
+    return jnp.min(jnp.where(peds.mask, d, jnp.inf), axis=-1, initial=jnp.inf)
+
+
+def crowd_step(before, after, prev_dir: jax.Array, params) -> tuple[jax.Array, ...]:
+    """The crowd measurements of one batch of transitions `before` -> `after` (brax States, (copies, ...)).
+
+    The gap is measured after the action (the pose and pedestrians at the end of the control period,
+    before any auto-reset). Where the step collided the post-step state is a respawn: a pedestrian
+    collision then counts as gap 0 (contact), a static one keeps the gap of the state it acted in.
+    The course is the direction of the step's displacement; a turn is counted between two consecutive
+    actions of an attempt that both moved at least STALL_SPEED * dt (`prev_dir` (copies, 2): the last
+    such unit displacement of the attempt, zeros for none).
+
+    Returns:
+      (gap m, stalled bool, turn rad, this step's unit displacement or zeros), each (copies,) or (copies, 2).
+    """
+    pre = ped_gap(before.pipeline_state.pose[..., :2], before.pipeline_state.peds, params)
+    post = ped_gap(after.pipeline_state.pose[..., :2], after.pipeline_state.peds, params)
+    m = after.metrics
+    gap = jnp.where(m["ped_collisions"] > 0, 0.0, jnp.where(m["static_collisions"] > 0, pre, post))
+    step = observation.achieved_goal(after.info["last_obs"]) - observation.achieved_goal(before.obs)
+    length = jnp.linalg.norm(step, axis=-1)
+    moved = length >= STALL_SPEED * params.dt
+    unit = jnp.where(moved[..., None], step / jnp.maximum(length, 1e-9)[..., None], 0.0)
+    cross = prev_dir[..., 0] * unit[..., 1] - prev_dir[..., 1] * unit[..., 0]
+    dot = jnp.sum(prev_dir * unit, axis=-1)
+    has_prev = jnp.any(prev_dir != 0.0, axis=-1)
+    turn = jnp.where(moved & has_prev, jnp.abs(jnp.arctan2(cross, dot)), 0.0)
+    return jnp.maximum(gap, 0.0), ~moved, turn, jnp.where(moved[..., None], unit, prev_dir)
 
 
 def make_protocol(env, policy: Callable, targets: int = 100, copies: int = 16,
@@ -108,25 +167,35 @@ def make_protocol(env, policy: Callable, targets: int = 100, copies: int = 16,
             st = jax.vmap(env.reset_with)(keys, scenario)
         else:
             st = jax.vmap(lambda k: env.reset_with(k, scenario))(keys)
-        acc = jnp.zeros((copies, 5), jnp.float32)  # actions, path, |dv|, |dw|, wheel travel.
-        rec = Attempts(zi - 1, zi, zf, zf, zf, zf, zf)
-        carry = (st, acc, rec, jnp.zeros(copies, jnp.int32), jnp.zeros((), jnp.int32))
+        # actions, path, |dv|, |dw|, wheel travel, discomfort, intrusions, stalled, turning, min gap.
+        acc = jnp.zeros((copies, 10), jnp.float32).at[:, 9].set(jnp.inf)
+        rec = Attempts(zi - 1, zi, zf, zf, zf, zf, zf, zi, zi, zf + jnp.inf, zi, zf)
+        prev_dir = jnp.zeros((copies, 2), jnp.float32)
+        carry = (st, acc, prev_dir, rec, jnp.zeros(copies, jnp.int32), jnp.zeros((), jnp.int32))
 
         def cond(c):
-            return jnp.any(c[3] < targets) & (c[4] < budget)
+            return jnp.any(c[4] < targets) & (c[5] < budget)
 
         def body(c):
-            st, acc, rec, idx, n = c
+            st, acc, prev_dir, rec, idx, n = c
             nst = env.step_batch(st, policy(params, st.obs))
             step_len, dv, dw, wheel = _motion(st.obs, nst.info["last_obs"], p)
-            acc = acc + jnp.stack([jnp.ones_like(dv), step_len, dv, dw, wheel], -1)
+            # MEASURE (after the step; nothing here feeds back into the rollout)
+            gap, stalled, turn, prev_dir = crowd_step(st, nst, prev_dir, p)
+            fl = lambda x: x.astype(jnp.float32)  # noqa: E731
+            acc = acc + jnp.stack([jnp.ones_like(dv), step_len, dv, dw, wheel, fl(gap < DISCOMFORT_DIST),
+                                   fl(gap < PERSONAL_SPACE), fl(stalled), turn, jnp.zeros_like(dv)], -1)
+            acc = acc.at[:, 9].min(gap)
             ended = (nst.done > 0) & (idx < targets)
             rec = record(rec, idx, ended, (_outcome(nst.metrics), acc[:, 0], acc[:, 1], st.info["d0"],
-                                           acc[:, 2], acc[:, 3], acc[:, 4]))
-            acc = jnp.where((nst.done > 0)[:, None], 0.0, acc)
-            return nst, acc, rec, idx + ended, n + 1
+                                           acc[:, 2], acc[:, 3], acc[:, 4], acc[:, 5], acc[:, 6], acc[:, 9],
+                                           acc[:, 7], acc[:, 8]))
+            done = (nst.done > 0)[:, None]
+            acc = jnp.where(done, jnp.zeros_like(acc).at[:, 9].set(jnp.inf), acc)
+            prev_dir = jnp.where(done, 0.0, prev_dir)
+            return nst, acc, prev_dir, rec, idx + ended, n + 1
 
-        return jax.lax.while_loop(cond, body, carry)[2]
+        return jax.lax.while_loop(cond, body, carry)[3]
 
     return jax.jit(protocol)
 
@@ -154,6 +223,29 @@ def hint_follower(env) -> Callable:
     return policy
 
 
+SCRIPTED = ("hint", "dwa")  # Policies without learning: the hint follower, the DWA baseline (`otd3_jax.dwa`).
+
+
+def check_scripted(name: str, path_hint: bool, action_mode: str) -> None:
+    """ValueError unless env options with this path_hint and action_mode can run the scripted policy `name`."""
+    from otd3_jax.dwa import check_dwa
+
+    if name not in SCRIPTED:
+        raise ValueError(f"scripted policy {name!r} is unknown: must be one of {SCRIPTED}")
+    if name == "hint":
+        check_hint_follower(path_hint, action_mode)
+    else:
+        check_dwa(action_mode)
+
+
+def scripted_policy(env, name: str) -> Callable:
+    """The scripted policy `name` (see SCRIPTED) for env: `policy(params, obs) -> action`, params unused."""
+    from otd3_jax.dwa import make_dwa
+
+    check_scripted(name, env.params.path_hint, env.params.action_mode)
+    return hint_follower(env) if name == "hint" else make_dwa(env)
+
+
 # ---------------------------------------------------------------------------------- statistics
 _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
          2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
@@ -177,12 +269,21 @@ def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
         return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
 
 
+def _host(a: Attempts) -> Attempts:
+    """Fields as numpy arrays (None kept: a record without the crowd measurements)."""
+    return Attempts(*(None if x is None else np.asarray(x) for x in a))
+
+
 def unit_metrics(a: Attempts, dt: float) -> dict[str, np.ndarray]:
     """Every metric of `METRICS` for each unit; fields (units, attempts) -> {key: (units,)}.
 
     Rates divide by finished attempts; time, actions, path ratio and energy use successful ones.
+    Crowd metrics (docs/metrics.md) use every finished attempt: discomfort, intrusion and stalled
+    rates are shares of their actions, stalled_s stalled seconds per attempt, path_irregularity
+    Σ|Δcourse| / Σ path length, min_ped_dist_m the mean of the attempts' smallest edge-to-edge
+    distance over attempts that had a pedestrian (NaN when none did).
     """
-    a = Attempts(*(np.asarray(x) for x in a))
+    a = _host(a)
     done = a.outcome >= 0
     ok = a.outcome == 0
     n = done.sum(-1)
@@ -196,7 +297,44 @@ def unit_metrics(a: Attempts, dt: float) -> dict[str, np.ndarray]:
     out["smooth_dv"] = _ratio((a.abs_dv * done).sum(-1), steps)
     out["smooth_dw"] = _ratio((a.abs_dw * done).sum(-1), steps)
     out["energy_per_m"] = _ratio((a.wheel_travel * ok).sum(-1), (a.distance * ok).sum(-1))
+    nan = np.full(n.shape, np.nan)
+    if a.discomfort is None:
+        return out | {k: nan for k in ("discomfort_rate", "intrusion_rate", "min_ped_dist_m", "stalled_rate",
+                                       "stalled_s", "path_irregularity")}
+    out["discomfort_rate"] = _ratio((a.discomfort * done).sum(-1), steps)
+    out["intrusion_rate"] = _ratio((a.intrusions * done).sum(-1), steps)
+    seen = done & np.isfinite(a.min_ped_gap)
+    out["min_ped_dist_m"] = _ratio(np.where(seen, a.min_ped_gap, 0.0).sum(-1), seen.sum(-1))
+    out["stalled_rate"] = _ratio((a.stalled * done).sum(-1), steps)
+    out["stalled_s"] = _ratio((a.stalled * done).sum(-1) * dt, n)
+    out["path_irregularity"] = _ratio((a.turning * done).sum(-1), (a.path_length * done).sum(-1))
     return out
+
+
+# Per-attempt crowd values for distributions: (key, axis label, scale).
+ATTEMPT_VALUES = (
+    ("discomfort_rate", "discomfort (% of actions)", 100.0),
+    ("intrusion_rate", "intrusion < 0.5 m (% of actions)", 100.0),
+    ("min_ped_dist_m", "min. distance to pedestrians (m)", 1.0),
+    ("stalled_rate", "stalled (% of actions)", 100.0),
+    ("path_irregularity", "path irregularity (rad/m)", 1.0),
+)
+
+
+def attempt_values(attempts: Attempts) -> dict[str, np.ndarray]:
+    """Per finished attempt (flattened over every leading axis): the crowd metrics of ATTEMPT_VALUES,
+    each a 1-D array; min_ped_dist_m only over attempts that had a pedestrian, path_irregularity over
+    attempts that moved. Empty arrays for a record without the crowd measurements."""
+    a = _host(attempts)
+    done = a.outcome >= 0
+    if a.discomfort is None:
+        return {k: np.zeros(0) for k, _, _ in ATTEMPT_VALUES}
+    steps = np.maximum(a.actions, 1)
+    moved = done & (a.path_length > 0)
+    return {"discomfort_rate": (a.discomfort / steps)[done], "intrusion_rate": (a.intrusions / steps)[done],
+            "min_ped_dist_m": a.min_ped_gap[done & np.isfinite(a.min_ped_gap)],
+            "stalled_rate": (a.stalled / steps)[done],
+            "path_irregularity": (a.turning / np.where(moved, a.path_length, 1.0))[moved]}
 
 
 def summarize(attempts: Attempts, dt: float) -> dict[str, tuple[float, float]]:
@@ -205,9 +343,9 @@ def summarize(attempts: Attempts, dt: float) -> dict[str, tuple[float, float]]:
     `attempts` fields are (copies, targets) for one policy (units = copies) or (seeds, copies,
     targets) for several training seeds (units = seeds; each seed's copies are pooled first).
     """
-    a = Attempts(*(np.asarray(x) for x in attempts))
+    a = _host(attempts)
     if a.outcome.ndim == 3:
-        a = Attempts(*(x.reshape(x.shape[0], -1) for x in a))
+        a = Attempts(*(None if x is None else x.reshape(x.shape[0], -1) for x in a))
     elif a.outcome.ndim != 2:
         raise ValueError(f"attempts must be (copies, targets) or (seeds, copies, targets), got {a.outcome.shape}")
     return {k: t_interval(v) for k, v in unit_metrics(a, dt).items()}

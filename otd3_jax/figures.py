@@ -5,6 +5,9 @@
   runs that trained several seeds get their mean line and a min–max band over seeds.
 - `comparison_bars`: success rate and mean time to goal per scenario and policy (Figs. 10–11),
   with 95 % intervals and, optionally, the paper's Table 2 values beside ours.
+- `crowd_distributions`: the per-attempt distributions (box plots) of the crowd-navigation metrics
+  (discomfort, intrusion, minimum distance to pedestrians, stalled time, path irregularity) per
+  scenario and policy, beside the tables' means.
 - `trajectories` + `paths_and_profiles`: several policies driven through the same goals from the same
   first state (Figs. 13–15): the paths in the arena and the vx, vy, ω profiles over time.
 - `policy_gifs`: the above plus one GIF per policy, for saved runs, scenario by scenario.
@@ -342,6 +345,66 @@ def comparison_bars(
     return _save(fig, path)
 
 
+# ---------------------------------------------------------------------------------- distributions
+def crowd_distributions(results: Mapping[str, Mapping[str, evaluate.Attempts]], path: str, title: str = "") -> str:
+    """Per-attempt distributions of the crowd metrics, one panel per `evaluate.ATTEMPT_VALUES` entry.
+
+    In each panel a box per scenario and policy: the quartiles, whiskers at the 5th and 95th
+    percentiles (no outlier points), the median as a line and the mean (what the tables report,
+    pooled per attempt here) as a white diamond. Scenarios along x, policies in their colours.
+    A policy with no value for a metric (e.g. min. distance where no attempt met a pedestrian) is
+    marked "n/a".
+
+    Args:
+      results: results[scenario][label] = `Attempts` of the protocol (any leading axes: pooled).
+      path: output PNG path.
+      title: figure title.
+    Returns:
+      path.
+    Raises:
+      ValueError: no results.
+    """
+    if not results:
+        raise ValueError("crowd_distributions: no results given")
+    scenarios = list(results)
+    labels = list(dict.fromkeys(lab for s in results.values() for lab in s))
+    colors = label_colors(labels)
+    values = {sc: {lab: evaluate.attempt_values(a) for lab, a in rows.items()} for sc, rows in results.items()}
+    n = len(evaluate.ATTEMPT_VALUES)
+    fig = _figure((min(20.0, 3.2 * n + 0.5 * len(scenarios) * len(labels)), 4.2))
+    axes = fig.subplots(1, n)
+    slot = 0.8 / max(len(labels), 1)
+    for ax, (key, name, scale) in zip(axes, evaluate.ATTEMPT_VALUES):
+        for i, sc in enumerate(scenarios):
+            for j, lab in enumerate(labels):
+                x = i - 0.4 + slot * (j + 0.5)
+                v = values[sc].get(lab, {}).get(key, np.zeros(0))
+                v = v[np.isfinite(v)] * scale
+                if lab not in values[sc]:
+                    continue
+                if not len(v):
+                    ax.text(x, 0.0, "n/a", ha="center", va="bottom", fontsize=7, color="grey")
+                    continue
+                ax.boxplot([v], positions=[x], widths=slot * 0.8, whis=(5, 95), showfliers=False,
+                           showmeans=True, patch_artist=True, manage_ticks=False,
+                           boxprops=dict(facecolor=colors[lab], edgecolor="black", lw=0.6, alpha=0.85),
+                           medianprops=dict(color="black", lw=1.0), whiskerprops=dict(lw=0.8),
+                           capprops=dict(lw=0.8),
+                           meanprops=dict(marker="D", markerfacecolor="white", markeredgecolor="black", ms=4))
+        ax.set_xticks(range(len(scenarios)), [_scenario_name(s) for s in scenarios], rotation=30 if len(scenarios) > 3
+                      else 0, fontsize=8)
+        ax.set_xlim(-0.55, len(scenarios) - 0.45)
+        ax.set_ylim(bottom=0.0)
+        ax.set_title(name, fontsize=9)
+        ax.grid(axis="y", alpha=0.3)
+    handles = [Patch(facecolor=colors[lab], edgecolor="black", lw=0.5, label=lab) for lab in labels]
+    handles.append(Line2D([], [], marker="D", mfc="white", mec="black", ls="none", label="mean"))
+    fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 6), fontsize=9, frameon=False)
+    fig.suptitle((title + ": " if title else "") + "per-attempt distributions (box: quartiles, whiskers: 5–95 %)",
+                 fontsize=11)
+    return _save(fig, path)
+
+
 # ---------------------------------------------------------------------------------- trajectories
 @functools.lru_cache(maxsize=32)
 def _goal_fn(env: NavEnv, n_goals: int) -> Callable:
@@ -596,7 +659,7 @@ def policy_gifs(runs: dict[str, str], scenarios: list[str], out_dir: str, seed: 
     return written
 
 
-__all__ = ["label_colors", "training_curves", "comparison_bars", "trajectories", "paths_and_profiles",
+__all__ = ["label_colors", "training_curves", "comparison_bars", "crowd_distributions", "trajectories", "paths_and_profiles",
            "policy_gifs"]
 
 

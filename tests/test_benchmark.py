@@ -27,6 +27,8 @@ def test_default_out_dir_is_outside_the_policy_folder():
     assert benchmark.default_out_dir(cfg) == os.path.join("eval", "otd3", "benchmark-test")
     cfg = benchmark.parse([f"run_dir={OTD3}", "split=dev", "policy=hint"])
     assert benchmark.default_out_dir(cfg).endswith("benchmark-dev-hint")
+    cfg = benchmark.parse([f"run_dir={OTD3}", "split=dev", "policy=dwa"])
+    assert benchmark.default_out_dir(cfg).endswith("benchmark-dev-dwa")
 
 
 @pytest.mark.slow
@@ -36,6 +38,7 @@ def test_small_dev_benchmark_writes_one_table(tmp_path):
                                           "list_targets=1", f"out_dir={tmp_path}"]))
     assert list(rows) == ["eval-1", "eval-2", "eval-3", "procgen-dev"]
     md = (tmp_path / "table.md").read_text()
-    assert "| scenario |" in md and "| procgen-dev |" in md and "\\|Δv\\|" in md
+    assert "| scenario |" in md and "| procgen-dev |" in md and "\\|Δv\\|" in md and "discomfort %" in md
+    assert (tmp_path / "distributions.png").stat().st_size > 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["seeds"] == [0] and 0.0 <= summary["rows"]["eval-2"]["success_rate"][0] <= 1.0

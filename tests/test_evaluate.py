@@ -65,20 +65,30 @@ def test_straight_line_policy_in_empty_arena_scores_100_percent(straight):
     assert math.isclose(s["time_to_goal_s"][0], s["actions_per_goal"][0] * env.params.dt, rel_tol=1e-6)
     # No rotation is ever commanded.
     assert s["smooth_dw"][0] < 1e-4
+    # A straight constant-velocity path: no turning, no stall; no pedestrian, so no discomfort and no distance.
+    assert s["path_irregularity"][0] < 1e-3 and np.all(a.turning < 1e-3)
+    assert s["stalled_rate"][0] == 0.0 and s["discomfort_rate"][0] == 0.0 and s["intrusion_rate"][0] == 0.0
+    assert math.isnan(s["min_ped_dist_m"][0]) and np.all(np.isinf(a.min_ped_gap))
 
 
 def test_table_columns_present_and_finite(straight, tmp_path):
     env, a = straight
     s = summarize(a, env.params.dt)
     assert set(k for k, _, _ in METRICS) == set(s)
-    for k, (m, h) in s.items():
-        assert math.isfinite(m) and math.isfinite(h), k
+    for k, (m, h) in s.items():  # Walls only: no pedestrian to measure a distance to.
+        assert math.isfinite(m) == math.isfinite(h) == (k != "min_ped_dist_m"), k
     md = write_tables({"scripted": s}, str(tmp_path), title="empty")
     assert md.count("\n| scripted |") == 1
     rows = open(tmp_path / "table.csv").read().splitlines()
     assert rows[0].split(",")[1:] == [c for k, _, _ in METRICS for c in (k, f"{k}_ci95")]
     vals = [float(v) for v in rows[1].split(",")[1:]]
-    assert len(vals) == 2 * len(METRICS) and all(math.isfinite(v) for v in vals)
+    assert len(vals) == 2 * len(METRICS) and sum(not math.isfinite(v) for v in vals) == 2  # min_ped_dist_m.
+    # The columns before the crowd metrics keep their order; the crowd metrics are appended.
+    keys = [k for k, _, _ in METRICS]
+    assert keys[:10] == ["success_rate", "static_collision_rate", "ped_collision_rate", "timeout_rate",
+                         "time_to_goal_s", "actions_per_goal", "path_ratio", "smooth_dv", "smooth_dw", "energy_per_m"]
+    assert keys[10:] == ["discomfort_rate", "intrusion_rate", "min_ped_dist_m", "stalled_rate", "stalled_s",
+                         "path_irregularity"]
 
 
 def test_policy_driving_into_the_wall_scores_zero_with_all_static_collisions():
@@ -168,6 +178,18 @@ def test_evaluate_command_env_options_are_checked_before_compiling(tmp_path):
         parse([f"run_dir={root}", "policy=planner"])
     with pytest.raises(ValueError, match="gif=true"):
         parse([f"run_dir={root}", "policy=hint", "gif=true"])
+
+
+def test_evaluate_command_dwa(tmp_path, capsys):
+    """policy=dwa runs the DWA baseline under a run's env options (here with the path hint)."""
+    from experiments import evaluate
+
+    root = os.path.join(PRETRAINED, "otd3-path")
+    assert evaluate.main([f"run_dir={root}", "scenario=eval-2", "targets=2", "copies=2", "policy=dwa",
+                          f"out_dir={tmp_path}"]) == 0
+    out = capsys.readouterr().out
+    assert "| DWA |" in out and "discomfort %" in out
+    assert os.path.exists(tmp_path / "eval-2" / "table.csv")
 
 
 def test_evaluate_command_hint_follower(tmp_path, capsys):
