@@ -32,7 +32,9 @@ def parked_env(gap: float):
         zero = jnp.zeros_like(es.peds.pref_speed)
         peds = es.peds.replace(pos=es.peds.pos.at[0].set(ped), waypoint=es.peds.waypoint.at[0].set(ped),
                                vel=jnp.zeros_like(es.peds.vel), pref_speed=zero, timer=zero + 1e3)
-        return st.replace(pipeline_state=es.replace(pose=pose, peds=peds, start=pose[:2]))
+        es = es.replace(pose=pose, peds=peds, start=pose[:2])
+        obs = env._observe(es)  # noqa: SLF001  (the observation of the moved robot: the protocol measures from it)
+        return st.replace(pipeline_state=es, obs=obs, info={**st.info, "last_obs": obs})
 
     env.reset_with = reset_with  # The protocol resets through the instance.
     return env
@@ -50,7 +52,7 @@ def test_parked_pedestrian_beside_a_standing_robot(gap, inside):
     assert s["min_ped_dist_m"][0] == pytest.approx(gap, abs=1e-5)
     assert s["stalled_rate"][0] == 1.0
     assert s["stalled_s"][0] == pytest.approx(env.params.episode_time)
-    assert math.isnan(s["path_irregularity"][0])  # No path, no irregularity.
+    assert np.all(a.turning == 0.0) and not s["path_irregularity"][0] > 0.0  # No course, no turning (0 or NaN).
 
 
 def test_ped_gap_is_edge_to_edge_and_ignores_masked_pedestrians():

@@ -172,3 +172,19 @@ def test_policy_gifs_on_a_saved_tiny_policy(tmp_path):
     with Image.open(out[0]) as im:
         assert im.n_frames == 5
     _png(out[1])
+
+
+def test_crowd_distributions_box_plots_per_scenario_and_policy(tmp_path):
+    """Box plots of per-attempt crowd metrics from protocol records; a metric with no value reads "n/a"."""
+    from otd3_jax.evaluate import make_protocol
+
+    env = E.make("eval-2", share_with=(), num_beams=36, obs_bins=12)
+    empty = E.make(EMPTY, share_with=(), num_beams=36, obs_bins=12)
+    run = lambda e: jax.device_get(make_protocol(e, _to_goal(e), targets=3, copies=2)(  # noqa: E731
+        None, jax.random.PRNGKey(0), e.scenario))
+    crowd, walls = run(env), run(empty)
+    results = {"eval-2": {"otd3": crowd, "td3": crowd}, "empty": {"otd3": walls}}
+    out = figures.crowd_distributions(results, str(tmp_path / "d" / "dist.png"), title="test")
+    assert _png(out).shape[1] > 600
+    with pytest.raises(ValueError, match="no results"):
+        figures.crowd_distributions({}, str(tmp_path / "x.png"))
