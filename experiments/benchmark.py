@@ -8,7 +8,8 @@
 Keys: run_dir (a run directory or a policy folder), split (dev | test, see `otd3_jax.splits`),
 policy (trained, or hint: the planner alone, driving at the path hint's waypoint under the run's env
 options; or dwa: the dynamic-window local planner `otd3_jax.dwa`, under the same options, heading for
-the hint's waypoint when the run has the hint, docs/baselines.md), targets and copies (per fixed scenario and evaluation seed: 100 and 16), list_targets
+the hint's waypoint when the run has the hint, docs/baselines.md), targets and copies (per fixed
+scenario and evaluation seed: 100 and 16), list_targets
 (targets per layout of a layout list and evaluation seed: 25), out_dir (default
 eval/<policy folder>/benchmark-<split>[-hint|-dwa]).
 
