@@ -108,3 +108,12 @@ def test_temporal_smoothness_is_the_mean_squared_action_change():
     assert float(L.temporal_smoothness(a, b)) == pytest.approx((4.0 + 0.0) / 2)
     with pytest.raises(ValueError, match="smooth_weight"):
         parse_overrides(["algo=dqn", "learner.smooth_weight=0.1"])
+
+
+def test_the_q_filter_imitates_only_where_the_demo_is_rated_higher():
+    q = jnp.array([-1.0, -1.0])
+    a, demo = jnp.zeros((2, 2)), jnp.ones((2, 2))
+    # Row 0 kept (sq 2), row 1 dropped: mean = 1; Q part = 1.
+    assert float(L.demo_actor_loss(q, a, demo, 1.0, jnp.array([True, False]))) == pytest.approx(2.0)
+    g = jax.grad(lambda x: L.demo_actor_loss(q, x, demo, 1.0, jnp.array([True, False])))(a)
+    np.testing.assert_allclose(g, [[-1.0, -1.0], [0.0, 0.0]])

@@ -92,6 +92,9 @@ class LearnerConfig:
     demo: str = "none"
     demo_weight: float = 0.0
     demo_decay: float = 0.0
+    # Imitate only where the critic rates the demonstrator's action above the actor's (Nair et al.
+    # 2018's Q-filter), so the actor may leave the follower where it has learned better.
+    demo_filter: bool = False
     # Not in the paper: CAPS's temporal smoothness term in the actor loss (`losses.temporal_smoothness`),
     # weight on mean ||mu(s) - mu(s')||^2 (0 = off). A TD3 algo.
     smooth_weight: float = 0.0

@@ -27,13 +27,17 @@ def td3_target(reward, terminal, next_obs, key, target_actor: Callable, target_c
     return reward + discount * (1.0 - terminal.astype(jnp.float32)) * jnp.minimum(q1, q2)
 
 
-def demo_actor_loss(q: jax.Array, action: jax.Array, demo_action: jax.Array, weight) -> jax.Array:
+def demo_actor_loss(q: jax.Array, action: jax.Array, demo_action: jax.Array, weight, where=None) -> jax.Array:
     """TD3+BC's actor loss (Fujimoto & Gu 2021) with a demonstrator in place of a dataset's actions:
     -mean Q / mean |Q| + weight * mean ||mu(s) - demo(s)||^2, with q (B,), actions (B, A). Dividing by
     mean |Q| (not differentiated) makes `weight` a share of the loss whatever the scale of returns;
-    weight 0 is TD3's loss, rescaled (the same direction for Adam)."""
+    weight 0 is TD3's loss, rescaled (the same direction for Adam). `where` (B,) bool, if given, keeps
+    the imitation term only on those rows (the Q-filter, `make_td3_losses`)."""
     lam = 1.0 / (jax.lax.stop_gradient(jnp.mean(jnp.abs(q))) + 1e-6)
-    return -lam * jnp.mean(q) + weight * jnp.mean(jnp.sum((action - demo_action) ** 2, -1))
+    sq = jnp.sum((action - demo_action) ** 2, -1)
+    if where is not None:
+        sq = jnp.where(where, sq, 0.0)
+    return -lam * jnp.mean(q) + weight * jnp.mean(sq)
 
 
 def temporal_smoothness(action: jax.Array, next_action: jax.Array) -> jax.Array:
@@ -67,13 +71,14 @@ def n_step_batch(steps: dict, discount: float) -> dict:
 
 
 def make_td3_losses(actor, critic, discount: float, policy_noise: float, noise_clip: float,
-                    demo: Callable | None = None, smooth_weight: float = 0.0):
+                    demo: Callable | None = None, smooth_weight: float = 0.0, demo_filter: bool = False):
     """Returns (critic_loss, actor_loss) closures over the flax modules.
 
     critic_loss(critic_params, target_actor_params, target_critic_params, batch, key) -> (loss, aux);
       a batch with `discount` (B,) (n-step) uses it in place of `discount`.
     actor_loss(actor_params, critic_params, batch, demo_weight) -> (loss, aux): TD3's, or with a
-      demonstrator `demo` (obs (B, D) -> actions (B, A)) `demo_actor_loss`; plus smooth_weight *
+      demonstrator `demo` (obs (B, D) -> actions (B, A)) `demo_actor_loss`, with `demo_filter` only
+      on rows where Q_1(s, demo(s)) > Q_1(s, mu(s)) (Nair et al. 2018's Q-filter); plus smooth_weight *
       `temporal_smoothness` when smooth_weight > 0.
     """
 
@@ -90,7 +95,15 @@ def make_td3_losses(actor, critic, discount: float, policy_noise: float, noise_c
     def actor_loss(actor_params, critic_params, batch: dict, demo_weight=0.0):
         a = actor.apply(actor_params, batch["obs"])
         q1, _ = critic.apply(critic_params, batch["obs"], a)
-        loss = -jnp.mean(q1) if demo is None else demo_actor_loss(q1, a, demo(batch["obs"]), demo_weight)
+        if demo is None:
+            loss = -jnp.mean(q1)
+        else:
+            d = demo(batch["obs"])
+            better = None
+            if demo_filter:  # Nair et al. 2018's Q-filter: imitate only where the critic rates the demo higher.
+                q_demo, _ = critic.apply(critic_params, batch["obs"], d)
+                better = jax.lax.stop_gradient(q_demo > q1)
+            loss = demo_actor_loss(q1, a, d, demo_weight, better)
         if smooth_weight:  # CAPS's temporal term: the action one stored step later.
             a_next = actor.apply(actor_params, batch.get("step_next_obs", batch["next_obs"]))
             loss = loss + smooth_weight * temporal_smoothness(a, a_next)

@@ -158,7 +158,7 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
                 raise ValueError(f"learner.demo={lc.demo!r} needs our env with env.path_hint=true")
             demo = functools.partial(observation.hint_action, layout=env.layout)
         critic_loss, actor_loss = L.make_td3_losses(actor, critic, lc.discount, lc.policy_noise, lc.noise_clip, demo,
-                                                    lc.smooth_weight)
+                                                    lc.smooth_weight, lc.demo_filter)
         a_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.actor_lr))
         c_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.critic_lr))
         store_dim = A
