@@ -277,19 +277,17 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("her.ratio", cfg.her.ratio is None or 0.0 <= cfg.her.ratio <= 1.0, "in [0, 1] or null", cfg.her.ratio)
     _check("her.strategy", not (cfg.env.path_hint and cfg.her.strategy != "none"),
            "'none' with env.path_hint=true (the hint depends on the goal; a relabelled goal has none)", cfg.her.strategy)
+    # The hint follower's action (the prior, the demonstrator) needs the hint, omni actions and an actor.
+    hint_follower = cfg.env.path_hint and cfg.env.action_mode == "omni" and cfg.algo != "dqn"
+    needs_follower = (f"'none' unless env.path_hint=true, env.action_mode='omni' and algo is otd3 or td3 (got "
+                      f"path_hint={cfg.env.path_hint}, action_mode={cfg.env.action_mode!r}, algo={cfg.algo!r})")
     _check("learner.action_prior", L.action_prior in ACTION_PRIORS, f"one of {ACTION_PRIORS}", L.action_prior)
-    _check("learner.action_prior", L.action_prior == "none" or (cfg.env.path_hint and cfg.env.action_mode == "omni"
-                                                                 and cfg.algo != "dqn"),
-           f"'none' unless env.path_hint=true, env.action_mode='omni' and algo is otd3 or td3 (got "
-           f"path_hint={cfg.env.path_hint}, action_mode={cfg.env.action_mode!r}, algo={cfg.algo!r})", L.action_prior)
+    _check("learner.action_prior", L.action_prior == "none" or hint_follower, needs_follower, L.action_prior)
     _check("learner.n_step", L.n_step >= 1, ">= 1", L.n_step)
     _check("learner.n_step", L.n_step == 1 or cfg.her.strategy == "none",
            f"1 with her.strategy={cfg.her.strategy!r} (a relabelled goal changes every reward of the run)", L.n_step)
     _check("learner.demo", L.demo in DEMOS, f"one of {DEMOS}", L.demo)
-    _check("learner.demo", L.demo == "none" or (cfg.env.path_hint and cfg.env.action_mode == "omni"
-                                                 and cfg.algo != "dqn"),
-           f"'none' unless env.path_hint=true, env.action_mode='omni' and algo is otd3 or td3 (got "
-           f"path_hint={cfg.env.path_hint}, action_mode={cfg.env.action_mode!r}, algo={cfg.algo!r})", L.demo)
+    _check("learner.demo", L.demo == "none" or hint_follower, needs_follower, L.demo)
     _check("learner.demo_weight", L.demo_weight >= 0, ">= 0", L.demo_weight)
     _check("learner.smooth_weight", L.smooth_weight >= 0 and (L.smooth_weight == 0 or cfg.algo != "dqn"),
            ">= 0, and 0 with algo=dqn (no actor)", L.smooth_weight)
