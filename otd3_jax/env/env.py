@@ -14,6 +14,9 @@ lives in `brax.envs.base.State`. Vectorise with `env.step_batch` (= `jax.vmap(en
 - `state.info["d0"]`, `state.info["start"]`: the episode's initial straight-line goal distance and position.
 - `state.metrics`: per-step counts `goals`, `static_collisions`, `ped_collisions`, `timeouts`,
   `overrides`, `episodes` (each 0 or 1 for one copy).
+- `step` updates `info` and `metrics` rather than rebuilding them (`merge_step`): keys a wrapper
+  added (brax's training wrappers: `steps`, `episode_metrics`, `first_obs`, ...) are kept, so brax's
+  own trainers run on this env (docs/brax.md).
 
 Episode semantics (D3): an episode is one goal attempt. It ends on arrival (terminal, +2500), on a
 collision (terminal, -2500) or at the time limit (truncation). After arrival or time-out the robot
@@ -106,6 +109,17 @@ def replace_rows(mask: jax.Array, fn, source, base, chunk: int):
     return jax.lax.while_loop(lambda c: jnp.any(c[0]), one_pass, (mask, base))[1]
 
 
+def merge_step(state: State, out: State) -> State:
+    """`state` updated with the step's result `out`: brax's `Env.step` convention.
+
+    `info` and `metrics` are updated, not rebuilt: the keys a wrapper put there (brax's
+    `EpisodeWrapper` `steps` / `episode_metrics`, `AutoResetWrapper` `first_obs`, `EvalWrapper`'s
+    `metrics["reward"]`, ...) survive the step, and the env's own keys take `out`'s values.
+    """
+    return state.replace(pipeline_state=out.pipeline_state, obs=out.obs, reward=out.reward, done=out.done,
+                         metrics={**state.metrics, **out.metrics}, info={**state.info, **out.info})
+
+
 class NavEnv(Env):
     """Omnidirectional robot with a 360° lidar among pedestrians (SPEC §1–§3).
 
@@ -169,7 +183,7 @@ class NavEnv(Env):
         after = self._after_episode(adv)
         nxt = jax.tree.map(lambda a, b: jnp.where(adv["done"], a, b), after, adv["stepped"])
         out = self._sense(state.pipeline_state, adv, nxt)
-        return out.replace(obs=jnp.where(adv["done"], self._observe(out.pipeline_state), out.obs))
+        return merge_step(state, out.replace(obs=jnp.where(adv["done"], self._observe(out.pipeline_state), out.obs)))
 
     def step_batch(self, state: State, action: jax.Array, chunk: int | None = None) -> State:
         """`jax.vmap(self.step)` for a batch of copies (leading axis), with the auto-reset compacted.
@@ -195,7 +209,8 @@ class NavEnv(Env):
         ranges = materialize(scan_all, nxt.pose[:1, 0])
         out = jax.vmap(self._sense)(state.pipeline_state, adv, nxt, ranges)
         # obs equals last_obs except where an episode ended: observe only those rows again.
-        return out.replace(obs=replace_rows(adv["done"], self._observe, out.pipeline_state, out.obs, chunk))
+        return merge_step(state, out.replace(obs=replace_rows(adv["done"], self._observe, out.pipeline_state, out.obs,
+                                                              chunk)))
 
     # ------------------------------------------------------------------ the three parts of a step
     def _advance(self, es: EnvState, action: jax.Array) -> dict:
