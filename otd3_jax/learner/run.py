@@ -4,7 +4,9 @@ A run directory holds `config.yaml` (the resolved config), `metrics.jsonl` (one 
 chunk), TensorBoard events under `tb/`, orbax checkpoints under `checkpoints/<chunk>/` with a
 `checkpoints/latest.json` marker written last (a crash mid-save never leaves a half checkpoint
 marked as good; it names the checkpoint relative to the run directory, so a run can be moved or
-copied), the final policy under `policy/`, and `resumes.jsonl` (one JSON object per resume).
+copied), the final policy under `policy/` (with an `env.json` when it trained on a user's brax Env,
+`run(cfg, env=...)`), and `resumes.jsonl` (one JSON object per resume). `run(cfg, progress_fn=...)`
+hands every evaluation's metrics.jsonl row to a callback, brax's way.
 
 Resuming (`resume=<run dir>`) continues the run in its own directory from its latest checkpoint.
 The run's saved `config.yaml` is the base: only the keys in `RESUME_OVERRIDES` may differ from it
@@ -320,10 +322,12 @@ def _start(cfg: C.TrainConfig, log) -> str:
     return run_dir
 
 
-def save_policy(run_dir: str, params: dict, cfg: C.TrainConfig) -> str:
+def save_policy(run_dir: str, params: dict, cfg: C.TrainConfig, env=None) -> str:
     """The final policy parameters (actor or Q-network) and the config beside them.
 
-    With `cfg.num_seeds` > 1, `params` holds every seed stacked on a leading axis."""
+    With `cfg.num_seeds` > 1, `params` holds every seed stacked on a leading axis. `env`: the
+    user's brax Env the run trained on (None: ours, built from the config); for one, `env.json`
+    records its class and sizes, and `load_policy` then needs the env passed again."""
     path = os.path.abspath(os.path.join(run_dir, "policy"))
     if os.path.exists(path):
         shutil.rmtree(path)
@@ -333,7 +337,20 @@ def save_policy(run_dir: str, params: dict, cfg: C.TrainConfig) -> str:
     ck.wait_until_finished()
     with open(os.path.join(path, "config.yaml"), "w") as f:
         f.write(C.to_yaml(cfg))
+    if env is not None:
+        with open(os.path.join(path, ENV_FILE), "w") as f:
+            json.dump(_env_record(env), f)
     return path
+
+
+ENV_FILE = "env.json"  # In policy/: the user-provided env a policy was trained on (absent for ours).
+
+
+def _env_record(env) -> dict:
+    """What `env.json` says about a user-provided env: its class and its observation / action sizes."""
+    cls = type(env)
+    return {"class": f"{cls.__module__}.{cls.__qualname__}", "observation_size": int(env.observation_size),
+            "action_size": int(env.action_size)}
 
 
 def _policy_dir(path: str) -> str:
@@ -350,18 +367,33 @@ def policy_config(path: str) -> C.TrainConfig:
     return C.from_yaml(os.path.join(_policy_dir(path), "config.yaml"))
 
 
-def load_policy(path: str):
+def load_policy(path: str, env=None):
     """(params, config, policy_fn) from a `policy/` folder (or a run directory holding one).
 
     `policy_fn(params, obs (..., D)) -> action (..., A)` is deterministic. When the run trained
     `config.num_seeds` > 1 seeds, every leaf of `params` has a leading seed axis (take seed i with
-    `jax.tree.map(lambda x: x[i], params)`).
+    `jax.tree.map(lambda x: x[i], params)`). `env`: for a run trained on a user's brax Env (`run(cfg,
+    env=...)`), that env again (its sizes shape the networks); None for ours, rebuilt from the config.
     Raises:
-      ValueError: no policy there.
+      ValueError: no policy there; a policy of a user's env loaded without `env`, or with an env whose
+        observation / action sizes differ from those it was trained with.
     """
     path = _policy_dir(path)
     cfg = C.from_yaml(os.path.join(path, "config.yaml"))
-    tr = T.make_trainer(cfg)
+    record_path = os.path.join(path, ENV_FILE)
+    if os.path.exists(record_path):
+        with open(record_path) as f:
+            record = json.load(f)
+        if env is None:
+            raise ValueError(f"{path!r} was trained on a user-provided env ({record['class']}, observation_size "
+                             f"{record['observation_size']}, action_size {record['action_size']}): pass it as "
+                             f"load_policy(path, env=...)")
+        got = _env_record(env)
+        if (got["observation_size"], got["action_size"]) != (record["observation_size"], record["action_size"]):
+            raise ValueError(f"{path!r} was trained on an env with observation_size {record['observation_size']} and "
+                             f"action_size {record['action_size']}; env= has {got['observation_size']} and "
+                             f"{got['action_size']}")
+    tr = T.make_trainer(cfg) if env is None else T.make_trainer(cfg, env=env, eval_env=env)
     ck = _checkpointer()
     keys = jax.random.split(jax.random.PRNGKey(0), cfg.num_seeds)
     init = jax.vmap(tr.init) if cfg.num_seeds > 1 else (lambda k: tr.init(k[0]))
@@ -388,11 +420,11 @@ def enable_compilation_cache() -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-def _jitted(cfg: C.TrainConfig, train_keys: jax.Array, log):
+def _jitted(cfg: C.TrainConfig, train_keys: jax.Array, log, env=None, eval_env=None):
     """Jitted (init, chunk, evaluate) over the run's seeds: vmapped for several seeds, else sharded
     over the local devices' 'data' mesh when there are several. Builds; compiles nothing."""
     mesh = T.data_mesh(cfg.num_envs) if cfg.num_seeds == 1 else None  # Seeds are vmapped on one device.
-    tr = T.make_trainer(cfg, mesh)
+    tr = T.make_trainer(cfg, mesh, env=env, eval_env=eval_env)
     if cfg.num_seeds > 1:
         init, chunk, evaluate = jax.vmap(tr.init), jax.vmap(tr.chunk), jax.vmap(tr.evaluate)
     else:
@@ -436,10 +468,12 @@ def _log_row(row: dict, metrics_path: str, writer) -> None:
             writer.add_scalar(k, v, row["env_steps"])
 
 
-def _train(cfg: C.TrainConfig, run_dir: str, ts: T.TrainState, chunks: range, chunk, evaluate, log):
+def _train(cfg: C.TrainConfig, run_dir: str, ts: T.TrainState, chunks: range, chunk, evaluate, log,
+           progress_fn=None, env=None):
     """Train `chunks`, logging every one and evaluating and checkpointing on cadence (and at the
-    run's last chunk, which also saves the policy). Returns (state, last evaluation, compile+first
-    chunk seconds)."""
+    run's last chunk, which also saves the policy). `progress_fn(env_steps, row)` after each
+    evaluation, with a copy of that chunk's metrics.jsonl row. `env`: a user's env (see
+    `save_policy`). Returns (state, last evaluation, compile+first chunk seconds)."""
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
@@ -474,11 +508,13 @@ def _train(cfg: C.TrainConfig, run_dir: str, ts: T.TrainState, chunks: range, ch
             if S > 1:
                 row["per_seed"] = per_seed
             _log_row(row, metrics_path, writer)
+            if progress_fn is not None and any(k.startswith("eval/") for k in row):
+                progress_fn(row["env_steps"], json.loads(json.dumps(row)))  # The row as metrics.jsonl holds it.
             bar.update(per_chunk)
             bar.set_postfix(sps=f"{row['perf/env_steps_per_s']:.0f}", success=f"{row['training/success_rate']:.2f}",
                             eval=f"{last_eval.get('success_rate', float('nan')):.2f}", stage=row["stage"])
             if last_chunk:  # The policy first: a checkpoint marked `policy` vouches for it (_policy_current).
-                save_policy(run_dir, ts.params, cfg)
+                save_policy(run_dir, ts.params, cfg, env)
                 save_checkpoint(run_dir, i, ts, cfg.checkpoint_buffer, policy=True)
             elif cfg.checkpoint_every and (i + 1) % cfg.checkpoint_every == 0:
                 save_checkpoint(run_dir, i, ts, cfg.checkpoint_buffer)
@@ -488,8 +524,18 @@ def _train(cfg: C.TrainConfig, run_dir: str, ts: T.TrainState, chunks: range, ch
     return ts, last_eval, compile_s
 
 
-def run(cfg: C.TrainConfig, log=print) -> dict[str, Any]:
+def run(cfg: C.TrainConfig, log=print, progress_fn=None, env=None, eval_env=None) -> dict[str, Any]:
     """Train according to `cfg`, or continue the run `cfg.resume` (see the module docstring).
+
+    Args:
+      cfg: a validated config (`config.parse_overrides`).
+      log: where lines of text go.
+      progress_fn: brax's hook, `progress_fn(env_steps: int, metrics: dict)`, called after every
+        evaluation with that chunk's metrics.jsonl row (`training/...`, `eval/...`, `env_steps`, ...),
+        e.g. to plot a run in a notebook.
+      env, eval_env: any brax `Env` to train and evaluate on instead of ours (as in
+        `train.make_trainer`; eval_env defaults to env). The policy is saved with an `env.json`;
+        `load_policy(path, env=...)` restores it. A resume needs the same env passed again.
 
     Returns:
       {"eval": the final evaluation (mean over seeds), "run_dir", "state": the final TrainState, or
@@ -511,7 +557,7 @@ def run(cfg: C.TrainConfig, log=print) -> dict[str, Any]:
 
     enable_compilation_cache()
     train_keys, eval_keys = run_keys(cfg.seed, cfg.num_seeds)
-    init, chunk, evaluate = _jitted(cfg, train_keys, log)
+    init, chunk, evaluate = _jitted(cfg, train_keys, log, env, eval_env)
     run_dir = _start(cfg, log) if plan is None else _reopen(plan, log)
     t_start = time.perf_counter()
     ts = init(train_keys)
@@ -519,9 +565,9 @@ def run(cfg: C.TrainConfig, log=print) -> dict[str, Any]:
         ts, _ = restore_checkpoint(run_dir, ts)
     if start_chunk < n_chunks:
         ts, last_eval, compile_s = _train(cfg, run_dir, ts, range(start_chunk, n_chunks), chunk,
-                                          lambda params: evaluate(params, eval_keys), log)
+                                          lambda params: evaluate(params, eval_keys), log, progress_fn, env)
     else:  # Trained to the end, but stopped before the policy was saved.
-        save_policy(run_dir, ts.params, cfg)
+        save_policy(run_dir, ts.params, cfg, env)
         _write_marker(run_dir, start_chunk - 1, bool(plan.mark["buffer"]), policy=True)
         last_eval, compile_s = _last_eval(os.path.join(run_dir, "metrics.jsonl")), None
     timing = f"compile+first chunk: {compile_s:.1f}s, " if compile_s is not None else ""

@@ -471,13 +471,14 @@ def length_note(cfg: TrainConfig) -> str:
             f"(exact values nearby: {lower}{steps:,})")
 
 
-def make_train(cfg: TrainConfig) -> Callable[[jax.Array], tuple[TrainState, dict, dict]]:
+def make_train(cfg: TrainConfig, env=None, eval_env=None) -> Callable[[jax.Array], tuple[TrainState, dict, dict]]:
     """`train(key) -> (final TrainState, per-chunk metrics (num_chunks,), final eval metrics)`.
 
     Pure and jittable; `jax.vmap(train)(keys)` trains several seeds in one compiled program. Training
-    uses `train_key(key)`, the final evaluation `eval_key(key)`.
+    uses `train_key(key)`, the final evaluation `eval_key(key)`. `env` / `eval_env`: any brax `Env`
+    (default: ours, from the config's scenarios), as in `make_trainer`.
     """
-    tr = make_trainer(cfg)
+    tr = make_trainer(cfg, env=env, eval_env=eval_env)
     n = num_chunks(cfg)
 
     def train(key):
