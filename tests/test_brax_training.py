@@ -76,7 +76,7 @@ def _finite_rewards(rows: list) -> list[float]:
 
 @pytest.mark.slow
 def test_brax_ppo_trains_on_our_env(env):
-    """brax's PPO, a couple of thousand steps, tiny networks: a finite evaluation reward (~5 min loaded CPU)."""
+    """brax's PPO, a couple of thousand steps, tiny networks: a finite evaluation reward (~2-5 min on 2 busy cores)."""
     brax_compat.install()
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as ppo
