@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import itertools
 from collections.abc import Callable, Sequence
 
@@ -9,6 +10,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from otd3_jax.env import observation
 
 
 LAST_INIT_SCALE = 3e-3  # Output layer weights ~ U(-3e-3, 3e-3) (DDPG's final-layer init), biases 0.
@@ -46,6 +49,24 @@ View = Callable[[jax.Array], jax.Array] | None  # What a network sees of obs (..
 
 def _seen(view: View, obs: jax.Array) -> jax.Array:
     return obs if view is None else view(obs)
+
+
+def view_for(egocentric: bool, env) -> View:
+    """What the networks see for `learner.egocentric`: the robot-frame part of our env's observation
+    (`observation.egocentric`), or all of it (None)."""
+    if not egocentric:
+        return None
+    if not hasattr(env, "layout"):
+        raise ValueError("learner.egocentric=true needs our env (its observation layout)")
+    return functools.partial(observation.egocentric, layout=env.layout)
+
+
+def hint_follower(env, option: str) -> Callable[[jax.Array], jax.Array]:
+    """The hint follower's action, obs (..., D) -> (..., A) (`observation.hint_action`), for the config
+    option `option` (e.g. "learner.demo='hint'", named in the error) that needs it."""
+    if not getattr(getattr(env, "layout", None), "guided", False):
+        raise ValueError(f"{option} needs our env with env.path_hint=true")
+    return functools.partial(observation.hint_action, layout=env.layout)
 
 
 # tanh(2) = 0.96: an actor with a logit prior starts at 96 % of the prior's action along each axis.

@@ -1,0 +1,91 @@
+"""The TD3 family (the otd3 and td3 presets): deterministic actor, twin critics, delayed actor and
+target updates (Fujimoto et al. 2018), with this trainer's options on top: an action prior, n-step
+targets (in the batch, `train.make_sample`), a demonstrator term and a smoothness term in the actor
+loss (`losses.make_td3_losses`)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from otd3_jax.learner import losses, networks
+from otd3_jax.learner.config import TrainConfig
+from otd3_jax.learner.types import Agent, Sampler
+
+
+def demo_weight(env_steps: jax.Array, cfg: TrainConfig) -> jax.Array:
+    """() the demonstrator's weight in the actor loss after env_steps transitions: learner.demo_weight,
+    decaying linearly to 0 over the first learner.demo_decay of total_steps (0: constant)."""
+    lc = cfg.learner
+    if lc.demo_decay == 0.0:
+        return jnp.float32(lc.demo_weight)
+    left = 1.0 - env_steps.astype(jnp.float32) / (lc.demo_decay * cfg.total_steps)
+    return lc.demo_weight * jnp.clip(left, 0.0, 1.0)
+
+
+def make_agent(cfg: TrainConfig, env) -> Agent:
+    """TD3 for `cfg` on `env` (brax `Env`; the prior and the demonstrator need ours with the path hint)."""
+    lc = cfg.learner
+    obs_dim, act_dim = env.observation_size, env.action_size
+    hidden = tuple(lc.hidden)
+    view = networks.view_for(lc.egocentric, env)
+    prior = None if lc.action_prior == "none" else networks.hint_follower(
+        env, f"learner.action_prior={lc.action_prior!r}")
+    mix = lc.prior_mix if lc.action_prior == "hint-mix" else 0.0
+    actor, critic = networks.Actor(hidden, act_dim, view, prior, mix), networks.TwinCritic(hidden, view)
+    demo = None if lc.demo == "none" else networks.hint_follower(env, f"learner.demo={lc.demo!r}")
+    critic_loss, actor_loss = losses.make_td3_losses(actor, critic, lc.discount, lc.policy_noise, lc.noise_clip,
+                                                     demo, lc.smooth_weight, lc.demo_filter)
+    a_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.actor_lr))
+    c_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.critic_lr))
+
+    def init(key):
+        dummy_o, dummy_a = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
+        ka, kc = jax.random.split(key)
+        p = {"actor": actor.init(ka, dummy_o), "critic": critic.init(kc, dummy_o, dummy_a)}
+        return p, p, {"actor": a_tx.init(p["actor"]), "critic": c_tx.init(p["critic"])}
+
+    def policy(params, obs):
+        """Deterministic action (..., A) in [-1, 1]."""
+        return actor.apply(params["actor"], obs)
+
+    def act(params, obs, key, env_steps):
+        """Uniform actions during the warm-up (`learning_starts`), then mu(s) + N(0, expl_noise^2), clipped."""
+        k_r, k_n = jax.random.split(key)
+        warm = env_steps < cfg.learning_starts
+        mu = actor.apply(params["actor"], obs)
+        noisy = jnp.clip(mu + lc.expl_noise * jax.random.normal(k_n, mu.shape), -1.0, 1.0)
+        a = jnp.where(warm, jax.random.uniform(k_r, mu.shape, minval=-1.0, maxval=1.0), noisy)
+        return a, a
+
+    def update(ts, sample: Sampler, key):
+        """A critic update; the actor and the targets every `policy_delay` critic updates."""
+        k_b, k_n = jax.random.split(key)
+        batch = sample(k_b)
+        (c_loss, aux), g = jax.value_and_grad(critic_loss, has_aux=True)(
+            ts.params["critic"], ts.target["actor"], ts.target["critic"], batch, k_n)
+        upd, c_opt = c_tx.update(g, ts.opt["critic"], ts.params["critic"])
+        critic_p = optax.apply_updates(ts.params["critic"], upd)
+        updates = ts.updates + 1
+
+        def delayed(_):
+            (a_loss, _), ga = jax.value_and_grad(actor_loss, has_aux=True)(ts.params["actor"], critic_p, batch,
+                                                                          demo_weight(ts.env_steps, cfg))
+            upd_a, a_opt = a_tx.update(ga, ts.opt["actor"], ts.params["actor"])
+            actor_p = optax.apply_updates(ts.params["actor"], upd_a)
+            target = {"actor": losses.polyak(ts.target["actor"], actor_p, lc.tau),
+                      "critic": losses.polyak(ts.target["critic"], critic_p, lc.tau)}
+            return actor_p, a_opt, target, a_loss, jnp.float32(1.0)
+
+        def skip(_):
+            return ts.params["actor"], ts.opt["actor"], ts.target, jnp.float32(0.0), jnp.float32(0.0)
+
+        actor_p, a_opt, target, a_loss, did = jax.lax.cond(updates % lc.policy_delay == 0, delayed, skip, None)
+        ts = ts.replace(params={"actor": actor_p, "critic": critic_p}, target=target,
+                        opt={"actor": a_opt, "critic": c_opt}, updates=updates)
+        m = dict(critic_loss=c_loss, actor_loss=a_loss * did, q=aux["q"], actor_count=did,
+                 relabelled=jnp.mean(batch["relabelled"].astype(jnp.float32)))
+        return ts, m
+
+    return Agent(init=init, act=act, update=update, policy=policy, store_dim=act_dim)
