@@ -56,10 +56,8 @@ def main() -> None:
 
     import jax
 
-    from otd3_jax import env as E
-
     spec = bench_spec(args.pedestrians, args.static, args.seed)
-    rates = [measure(E, spec, args, k) for k in args.safety_horizon]
+    rates = [measure(spec, args, k) for k in args.safety_horizon]
     print(f"devices={jax.devices()} cores={os.cpu_count()} num_envs={args.num_envs} beams={args.beams} "
           f"pedestrians={args.pedestrians} static={args.static}")
     for k, rate in zip(args.safety_horizon[1:], rates[1:]):
@@ -67,12 +65,14 @@ def main() -> None:
     print(f"env_steps_per_s={rates[0]:.1f}")
 
 
-def measure(E, spec, args, horizon: int) -> float:
+def measure(spec, args, horizon: int) -> float:
     """Best env steps/s over `args.repeats` timed rollouts, filter per `horizon` (0 = off)."""
     import jax
 
+    import otd3_jax.env
+
     filt = dict(safety_filter=True, safety_fallback="evade", safety_horizon=horizon) if horizon else {}
-    env = E.make(spec, share_with=(), num_beams=args.beams, obs_bins=0, max_episode_steps=100, **filt)
+    env = otd3_jax.env.make(spec, share_with=(), num_beams=args.beams, obs_bins=0, max_episode_steps=100, **filt)
     n = args.num_envs
 
     def rollout(state, key):

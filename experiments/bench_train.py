@@ -34,7 +34,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
-from otd3_jax.learner import buffer as B
+from otd3_jax.learner import buffer
 
 CAPACITIES = {"10k": 10_000, "100k": 100_000, "1m": 1_000_000}  # 100k: diagnostic only.
 
@@ -60,7 +60,7 @@ def bench_training(algo: str, num_envs: int, chunk_steps: int, repeats: int, see
 
     (ts, _), first_s = _timed(lambda: chunk(ts))  # Compile + one chunk.
     fills = 0
-    while int(B.size(ts.buffer)) < cfg.learner.batch_size and fills < 1000:  # Small N: fill one batch first.
+    while int(buffer.size(ts.buffer)) < cfg.learner.batch_size and fills < 1000:  # Small N: fill one batch first.
         ts, _ = jax.block_until_ready(chunk(ts))
         fills += 1
     old = ts.buffer.data
@@ -96,17 +96,17 @@ def _buffer_inputs(num_envs: int, obs_dim: int, act_dim: int, key: jax.Array) ->
                 pos=jax.random.uniform(k[4], (num_envs, 2)))
 
 
-def _insert(buf: B.Buffer, x: dict[str, jax.Array]) -> B.Buffer:
+def _insert(buf: buffer.Buffer, x: dict[str, jax.Array]) -> buffer.Buffer:
     """One insert: one column for every copy, about 1% of the copies ending an episode."""
     done = (jnp.arange(buf.num_envs) + buf.col) % 97 == 0
-    return B.insert(buf, x["obs"], x["action"], x["reward"], x["next_obs"], done, done, done & (buf.col % 2 == 0),
+    return buffer.insert(buf, x["obs"], x["action"], x["reward"], x["next_obs"], done, done, done & (buf.col % 2 == 0),
                     x["pos"], x["pos"])
 
 
-def _sample(buf: B.Buffer, key: jax.Array, batch: int) -> jax.Array:
+def _sample(buf: buffer.Buffer, key: jax.Array, batch: int) -> jax.Array:
     """One `sample_indices` + `gather`; every gathered field feeds the checksum, so none is dead code."""
-    rows, cols = B.sample_indices(buf, key, batch)
-    return sum(jnp.sum(v.astype(jnp.float32)) for v in B.gather(buf, rows, cols).values())
+    rows, cols = buffer.sample_indices(buf, key, batch)
+    return sum(jnp.sum(v.astype(jnp.float32)) for v in buffer.gather(buf, rows, cols).values())
 
 
 def _kernels(batch: int) -> dict[str, Callable]:
@@ -146,10 +146,10 @@ def bench_buffers(capacities: dict[str, int], num_envs: int, obs_dim: int, act_d
     kernels = _kernels(batch)
     runners = {name: _scanned(k, iters) for name, k in kernels.items()}
     single = jax.jit(kernels["insert+sample"], donate_argnums=0)
-    bufs: dict[str, B.Buffer] = {}
+    bufs: dict[str, buffer.Buffer] = {}
     for cap_name, capacity in capacities.items():
-        columns = B.columns_for(capacity, num_envs)
-        buf = jax.jit(lambda p, c=columns: B.init(num_envs, c, obs_dim, act_dim, p))(x["pos"])
+        columns = buffer.columns_for(capacity, num_envs)
+        buf = jax.jit(lambda p, c=columns: buffer.init(num_envs, c, obs_dim, act_dim, p))(x["pos"])
         # Steady state: the buffer has wrapped, so sampling draws from the whole capacity.
         buf = buf.replace(col=jnp.int32(columns))
         for run in runners.values():  # Compile (and touch every page) before timing.

@@ -104,7 +104,7 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
     import jax
     import jax.numpy as jnp
 
-    from otd3_jax import env as E
+    import otd3_jax.env
     from otd3_jax.env.scenarios import LAYOUT_LISTS
     from otd3_jax.evaluate import Attempts, check_scripted, make_protocol, scripted_policy
     from otd3_jax.learner.config import env_kwargs, merge_overrides, validate
@@ -125,7 +125,8 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
         check_scripted(scripted, cfg.env.path_hint, cfg.env.action_mode)
     fixed = [n for n in scenarios if n not in LAYOUT_LISTS]
     groups = ([fixed] if fixed else []) + [[n] for n in scenarios if n in LAYOUT_LISTS]
-    envs = [E.make(group[0], share_with=tuple(group), **env_kwargs(cfg)) for group in groups]  # Bad options fail here.
+    # Bad options fail here.
+    envs = [otd3_jax.env.make(group[0], share_with=tuple(group), **env_kwargs(cfg)) for group in groups]
     params, _, trained = (None, None, None) if scripted else load_policy(path)
     out: dict = {"_config": cfg, "_env": envs[0]}
     for group, env in zip(groups, envs):

@@ -65,12 +65,12 @@ def main(argv: list[str] | None = None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from otd3_jax import env as E
+    import otd3_jax.env
     from otd3_jax.learner.config import env_kwargs
 
     if tcfg.num_seeds > 1:
         params = jax.tree.map(lambda x: x[cfg.policy_seed], params)
-    env = E.make(cfg.scenario, **env_kwargs(tcfg))
+    env = otd3_jax.env.make(cfg.scenario, **env_kwargs(tcfg))
     vmax = env.params.v_max
 
     @jax.jit

@@ -61,14 +61,14 @@ def main() -> None:
     import jax
     import numpy as np
 
-    from otd3_jax import env as E
+    import otd3_jax.env
     from otd3_jax.env import viewer
     from otd3_jax.env.scenarios import PRESETS, to_data
 
     if args.gif_scenario not in PRESETS:
         ap.error(f"--gif-scenario {args.gif_scenario!r}: expected one of {sorted(PRESETS)}")
     os.makedirs(args.out, exist_ok=True)
-    base = E.make(args.gif_scenario)
+    base = otd3_jax.env.make(args.gif_scenario)
     if base.params.action_mode != "omni":
         raise SystemExit("the scripted policy needs action_mode='omni'")
     reset = jax.jit(base.reset_with)
@@ -77,7 +77,7 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
 
     def env_for(name):
-        env = E.make(name)  # Validates the preset; all presets share the base env's params.
+        env = otd3_jax.env.make(name)  # Validates the preset; all presets share the base env's params.
         return env if env.params != base.params else base
 
     t_sim = t_png = 0.0

@@ -23,7 +23,7 @@ import numpy as np
 
 from otd3_jax.env import kinematics, lidar, observation
 from otd3_jax.env.types import EnvParams
-from otd3_jax.learner import config as C
+from otd3_jax.learner import config
 from otd3_jax.learner import networks
 from otd3_jax import export_runtime
 
@@ -33,10 +33,10 @@ OPSET = 17
 RUNTIME_NAME = "otd3_runtime.py"  # The NumPy runtime's name next to an exported .npz.
 
 
-def env_params(cfg: C.TrainConfig) -> EnvParams:
+def env_params(cfg: config.TrainConfig) -> EnvParams:
     """The static env parameters a policy trained with (robot, lidar, filter, path hint), no scenario."""
     fields = {f.name for f in dataclasses.fields(EnvParams)}
-    return EnvParams(**{k: v for k, v in C.env_kwargs(cfg).items() if k in fields})
+    return EnvParams(**{k: v for k, v in config.env_kwargs(cfg).items() if k in fields})
 
 
 def observation_entries(p: EnvParams) -> list[dict]:
@@ -83,21 +83,21 @@ def _slice(s: slice) -> list[int]:
     return [s.start, s.stop]
 
 
-def metadata(cfg: C.TrainConfig, hidden: list[int], source: dict) -> dict:
+def metadata(cfg: config.TrainConfig, hidden: list[int], source: dict) -> dict:
     """The JSON metadata of an exported policy (docs/deploy.md names every key)."""
     from otd3_jax.env import planner
 
     p = env_params(cfg)
     lay = observation.ObsLayout.of(p)
     lc = cfg.learner
-    is_dqn = cfg.algo == "dqn"
+    discrete = cfg.algo == "dqn"
     omni = p.action_mode == "omni"
-    net = dict(type="q_network" if is_dqn else "actor", hidden=list(hidden), activation="relu",
+    net = dict(type="q_network" if discrete else "actor", hidden=list(hidden), activation="relu",
                layer_norm_epsilon=1e-6, layer_norm="flax fast variance: max(0, E[x^2] - E[x]^2)",
                view="egocentric" if lc.egocentric else "full",
-               prior="none" if is_dqn else lc.action_prior, prior_gain=networks.PRIOR_GAIN,
+               prior="none" if discrete else lc.action_prior, prior_gain=networks.PRIOR_GAIN,
                prior_mix=lc.prior_mix if lc.action_prior == "hint-mix" else 0.0,
-               output="twist_table[argmax Q]" if is_dqn else "tanh (see prior)")
+               output="twist_table[argmax Q]" if discrete else "tanh (see prior)")
     bins = p.obs_bins or p.num_beams
     angles = lidar.beam_angles(p.num_beams)
     guide = ("a geodesic distance field to the goal over a path_grid x path_grid grid of the static map "
@@ -157,7 +157,7 @@ def metadata(cfg: C.TrainConfig, hidden: list[int], source: dict) -> dict:
                                     "the candidate twist clear longest, then farthest from pedestrians"))
             if p.safety_filter else None,
         },
-        "config": C.to_yaml(cfg),
+        "config": config.to_yaml(cfg),
     }
 
 
@@ -167,7 +167,7 @@ def _hidden_of(net: dict) -> list[int]:
     return [int(mlp[f"Dense_{i}"]["bias"].shape[-1]) for i in range(n)]
 
 
-def weights_of(net: dict, cfg: C.TrainConfig) -> dict[str, np.ndarray]:
+def weights_of(net: dict, cfg: config.TrainConfig) -> dict[str, np.ndarray]:
     """One seed's network as flat float32 arrays: dense{i}_kernel (in, out), dense{i}_bias,
     norm{i}_scale, norm{i}_bias, and DQN's twist_table (num_actions, A)."""
     mlp = net["params"]["MLP_0"]

@@ -631,7 +631,7 @@ def policy_gifs(runs: dict[str, str], scenarios: list[str], out_dir: str, seed: 
     Raises:
       ValueError: no runs or scenarios; a run without a policy.
     """
-    from otd3_jax import env as E
+    import otd3_jax.env
     from otd3_jax.learner.config import env_kwargs
     from otd3_jax.learner.run import load_policy
 
@@ -647,7 +647,7 @@ def policy_gifs(runs: dict[str, str], scenarios: list[str], out_dir: str, seed: 
         kw = env_kwargs(cfg)
         group = next((g for g in envs if g[0] == kw), None)
         if group is None:
-            group = (kw, E.make(scenarios[0], share_with=tuple(scenarios), **kw), [])
+            group = (kw, otd3_jax.env.make(scenarios[0], share_with=tuple(scenarios), **kw), [])
             envs.append(group)
         group[2].append(label)
     env_of = {label: env for _, env, labels in envs for label in labels}

@@ -33,13 +33,14 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from otd3_jax import env as E
+import otd3_jax.env
+from otd3_jax.env import NavEnv
 from otd3_jax.env.observation import ObsLayout
 
 INFO_KEYS = ("overridden", "goals", "static_collisions", "ped_collisions", "timeouts")
 
 
-def observation_space(nav: E.NavEnv) -> spaces.Box:
+def observation_space(nav: NavEnv) -> spaces.Box:
     """The Box of one observation (D,) float32: [-1, 1] for cosines, sines and wheel speeds (saturated
     at the wheel limit), [0, 1] for the lidar and the collision flag, unbounded elsewhere."""
     lay = ObsLayout.of(nav.params)
@@ -60,15 +61,15 @@ def observation_space(nav: E.NavEnv) -> spaces.Box:
     return spaces.Box(low, high, dtype=np.float32)
 
 
-def action_space(nav: E.NavEnv) -> spaces.Box:
+def action_space(nav: NavEnv) -> spaces.Box:
     """The Box of one action (A,) in [-1, 1] (scaled by the velocity bounds inside the env)."""
     return spaces.Box(-1.0, 1.0, (nav.action_size,), np.float32)
 
 
-def _make(scenario: str, env: E.NavEnv | None, options: dict) -> E.NavEnv:
+def _make(scenario: str, env: NavEnv | None, options: dict) -> NavEnv:
     if env is not None and options:
         raise ValueError(f"env options {sorted(options)} with env=...: pass one or the other")
-    return E.make(scenario, **options) if env is None else env
+    return otd3_jax.env.make(scenario, **options) if env is None else env
 
 
 class NavGymEnv(gymnasium.Env):
@@ -84,7 +85,7 @@ class NavGymEnv(gymnasium.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
-    def __init__(self, scenario: str = "train-crowded", render_mode: str | None = None, env: E.NavEnv | None = None,
+    def __init__(self, scenario: str = "train-crowded", render_mode: str | None = None, env: NavEnv | None = None,
                  **options: Any):
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode={render_mode!r} is invalid: must be None or one of "
@@ -139,7 +140,7 @@ class NavVectorEnv(VectorEnv):
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
 
-    def __init__(self, num_envs: int, scenario: str = "train-crowded", env: E.NavEnv | None = None, **options: Any):
+    def __init__(self, num_envs: int, scenario: str = "train-crowded", env: NavEnv | None = None, **options: Any):
         if num_envs < 1:
             raise ValueError(f"num_envs={num_envs} is invalid: must be >= 1")
         self.nav = _make(scenario, env, options)

@@ -26,7 +26,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from otd3_jax.learner import buffer as B
+from otd3_jax.learner import buffer
 
 
 class GoalFns(NamedTuple):
@@ -45,7 +45,7 @@ def her_share(strategy: str, k: int, ratio: float | None) -> float:
     return 0.5 if strategy == "final" else k / (k + 1.0)
 
 
-def relabel_batch(buf: B.Buffer, rows: jax.Array, cols: jax.Array, batch: dict, key: jax.Array,
+def relabel_batch(buf: buffer.Buffer, rows: jax.Array, cols: jax.Array, batch: dict, key: jax.Array,
                   strategy: str, k: int, fns: GoalFns, reward_scale: float, ratio: float | None = None) -> dict:
     """Relabel part of a sampled batch in place of the originals.
 
@@ -62,22 +62,22 @@ def relabel_batch(buf: B.Buffer, rows: jax.Array, cols: jax.Array, batch: dict, 
     if strategy not in ("final", "future"):
         return dict(batch, reward=batch["reward"] * reward_scale, relabelled=none)  # overridden passes through
     C = buf.columns
-    ep = B.episode_at(buf, rows, cols)
+    ep = buffer.episode_at(buf, rows, cols)
     slot = ep % C
-    info = B.episode_info(buf, rows, slot)
+    info = buffer.episode_info(buf, rows, slot)
     known = (info["id"] == ep) & (ep >= 0)
     status = info["status"]
     k_coin, k_future = jax.random.split(key)
     if strategy == "final":
-        eligible = known & (status == B.FAILED)
+        eligible = known & (status == buffer.FAILED)
         goal = info["final"]
     else:
-        eligible = known & (status != B.RUNNING)
+        eligible = known & (status != buffer.RUNNING)
         # Later steps of the same episode whose next_obs may serve: all up to its end, except the
         # collision step's (the collision pose, D7). span = -1: the collision step itself.
         span = (info["end"] % C - cols) % C - info["collided"].astype(jnp.int32)
         off = jnp.floor(jax.random.uniform(k_future, (n,)) * (jnp.maximum(span, 0) + 1)).astype(jnp.int32)
-        later = fns.achieved_goal(B.next_obs_at(buf, rows, (cols + off) % C))
+        later = fns.achieved_goal(buffer.next_obs_at(buf, rows, (cols + off) % C))
         goal = jnp.where((span >= 0)[:, None], later, info["final"])
     use = eligible & (jax.random.uniform(k_coin, (n,)) < her_share(strategy, k, ratio))
     d0 = jnp.linalg.norm(goal - info["start"], axis=-1)

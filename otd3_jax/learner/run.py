@@ -30,8 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from otd3_jax.learner import config as C
-from otd3_jax.learner import train as T
+from otd3_jax.learner import config
+from otd3_jax.learner import train
 
 # The keys a resume may change. They set how long the run goes on, how often it is evaluated and
 # checkpointed, and what it prints, not what a training step does or the shapes of the TrainState:
@@ -60,8 +60,8 @@ def run_keys(seed: int, num_seeds: int) -> tuple[jax.Array, jax.Array]:
     coincide: split(k, 1)[0] == split(k, 16)[0]).
     """
     seeds = jax.random.split(jax.random.PRNGKey(seed), num_seeds)
-    train, evaluation = jax.vmap(T.train_key)(seeds), jax.vmap(T.eval_key)(seeds)
-    return (train[0], evaluation[0]) if num_seeds == 1 else (train, evaluation)
+    training, evaluation = jax.vmap(train.train_key)(seeds), jax.vmap(train.eval_key)(seeds)
+    return (training[0], evaluation[0]) if num_seeds == 1 else (training, evaluation)
 
 
 def _checkpointer():
@@ -94,7 +94,7 @@ def _write_marker(run_dir: str, chunk_idx: int, with_buffer: bool, policy: bool)
     os.replace(tmp, os.path.join(root, "latest.json"))  # Atomic: the marker only names complete saves.
 
 
-def save_checkpoint(run_dir: str, chunk_idx: int, ts: T.TrainState, with_buffer: bool, policy: bool = False) -> str:
+def save_checkpoint(run_dir: str, chunk_idx: int, ts: train.TrainState, with_buffer: bool, policy: bool = False) -> str:
     """Save the whole state (buffer optional) and then mark it as the latest good checkpoint."""
     path = os.path.join(os.path.abspath(run_dir), "checkpoints", f"{chunk_idx:06d}")
     if os.path.exists(path):
@@ -126,7 +126,7 @@ def latest_checkpoint(run_dir: str) -> dict | None:
     return {**mark, "path": os.path.join(root, path)}
 
 
-def restore_checkpoint(run_dir: str, template: T.TrainState) -> tuple[T.TrainState, int]:
+def restore_checkpoint(run_dir: str, template: train.TrainState) -> tuple[train.TrainState, int]:
     """Restore the latest checkpoint into the structure of `template`; returns (state, chunk)."""
     mark = latest_checkpoint(run_dir)
     if mark is None:
@@ -148,13 +148,13 @@ class Resume:
     """A checked resume, before anything is written: where, from which checkpoint, with what config."""
 
     run_dir: str
-    saved: C.TrainConfig  # The run's config.yaml.
-    config: C.TrainConfig  # `saved` with the allowed overrides applied: what the resumed run trains.
+    saved: config.TrainConfig  # The run's config.yaml.
+    config: config.TrainConfig  # `saved` with the allowed overrides applied: what the resumed run trains.
     changed: dict[str, tuple[Any, Any]]  # Allowed key -> (saved value, new value), for those that differ.
     mark: dict  # Its latest.json, path resolved.
 
 
-def _flat_config(cfg: C.TrainConfig) -> dict[str, Any]:
+def _flat_config(cfg: config.TrainConfig) -> dict[str, Any]:
     """Dotted key -> value (tuples as lists, as YAML gives them back)."""
     out: dict[str, Any] = {}
 
@@ -169,7 +169,7 @@ def _flat_config(cfg: C.TrainConfig) -> dict[str, Any]:
     return out
 
 
-def config_changes(old: C.TrainConfig, new: C.TrainConfig) -> dict[str, tuple[Any, Any]]:
+def config_changes(old: config.TrainConfig, new: config.TrainConfig) -> dict[str, tuple[Any, Any]]:
     """The keys (dotted) whose values differ, with (old, new); where a run lives (run_dir, resume) aside."""
     a, b = _flat_config(old), _flat_config(new)
     return {k: (a.get(k), b.get(k)) for k in sorted(a.keys() | b.keys())
@@ -193,7 +193,7 @@ def _checked_marker(run_dir: str) -> dict:
     return mark
 
 
-def plan_resume(cfg: C.TrainConfig) -> Resume:
+def plan_resume(cfg: config.TrainConfig) -> Resume:
     """Check that `cfg` may resume the run `cfg.resume` and say how; reads files, writes none.
 
     Raises:
@@ -202,7 +202,7 @@ def plan_resume(cfg: C.TrainConfig) -> Resume:
     """
     run_dir = cfg.resume
     mark = _checked_marker(run_dir)
-    saved = C.from_yaml(os.path.join(run_dir, "config.yaml"))
+    saved = config.from_yaml(os.path.join(run_dir, "config.yaml"))
     if cfg.run_dir and cfg.run_dir != saved.run_dir and os.path.realpath(cfg.run_dir) != os.path.realpath(run_dir):
         raise ValueError(f"run_dir={cfg.run_dir!r} with resume={run_dir!r}: a run resumes in its own directory "
                          f"(copy it to branch off)")
@@ -212,19 +212,19 @@ def plan_resume(cfg: C.TrainConfig) -> Resume:
         listed = ", ".join(f"{k} ({old!r} -> {new!r})" for k, (old, new) in refused.items())
         raise ValueError(f"resume={run_dir!r} cannot change {listed}: the run would no longer be the one saved "
                          f"(allowed on resume: {', '.join(RESUME_OVERRIDES)})")
-    config = T.replace_config(saved, **{k: new for k, (_, new) in changed.items()})
-    return Resume(run_dir, saved, config, changed, mark)
+    resumed = train.replace_config(saved, **{k: new for k, (_, new) in changed.items()})
+    return Resume(run_dir, saved, resumed, changed, mark)
 
 
-def resume_config(run_dir: str, overrides: Sequence[str] = ()) -> C.TrainConfig:
+def resume_config(run_dir: str, overrides: Sequence[str] = ()) -> config.TrainConfig:
     """The config that resumes `run_dir`: its saved config.yaml, `overrides` (key=value) on top.
 
     Raises:
       ValueError: as `plan_resume`, or a malformed or badly typed override.
     """
     _checked_marker(run_dir)
-    saved = C.from_yaml(os.path.join(run_dir, "config.yaml"))
-    cfg = C.validate(C.merge_overrides(saved, list(overrides)))
+    saved = config.from_yaml(os.path.join(run_dir, "config.yaml"))
+    cfg = config.validate(config.merge_overrides(saved, list(overrides)))
     cfg.resume = run_dir
     plan_resume(cfg)
     return cfg
@@ -280,14 +280,14 @@ def _reopen(plan: Resume, log) -> str:
     """Write what a resume changes: config.yaml (only if an override changed it), metrics.jsonl
     without the chunks to be trained again, and a record in resumes.jsonl; returns the run dir."""
     cfg, chunk_idx = plan.config, int(plan.mark["chunk"])
-    log(f"resuming {plan.run_dir} from chunk {chunk_idx}\n--- resolved config ---\n{C.to_yaml(cfg)}"
+    log(f"resuming {plan.run_dir} from chunk {chunk_idx}\n--- resolved config ---\n{config.to_yaml(cfg)}"
         f"-----------------------")
-    if T.length_note(cfg):
-        log(T.length_note(cfg))
+    if train.length_note(cfg):
+        log(train.length_note(cfg))
     if plan.changed:
         log("changed on resume: " + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in plan.changed.items()))
         with open(os.path.join(plan.run_dir, "config.yaml"), "w") as f:
-            f.write(C.to_yaml(cfg))
+            f.write(config.to_yaml(cfg))
     dropped = _drop_rows_after(os.path.join(plan.run_dir, "metrics.jsonl"), chunk_idx)
     if dropped:
         log(f"dropped {dropped} metrics.jsonl rows after chunk {chunk_idx} (they are trained again)")
@@ -306,21 +306,21 @@ def _reopen(plan: Resume, log) -> str:
     return plan.run_dir
 
 
-def _start(cfg: C.TrainConfig, log) -> str:
+def _start(cfg: config.TrainConfig, log) -> str:
     """Create a new run's directory and write its config.yaml; returns the directory."""
     run_dir = cfg.run_dir or default_run_dir(cfg)
     cfg.run_dir = run_dir
     os.makedirs(run_dir, exist_ok=True)
-    resolved = C.to_yaml(cfg)
+    resolved = config.to_yaml(cfg)
     log(f"run_dir: {run_dir}\n--- resolved config ---\n{resolved}-----------------------")
-    if T.length_note(cfg):
-        log(T.length_note(cfg))
+    if train.length_note(cfg):
+        log(train.length_note(cfg))
     with open(os.path.join(run_dir, "config.yaml"), "w") as f:
         f.write(resolved)
     return run_dir
 
 
-def save_policy(run_dir: str, params: dict, cfg: C.TrainConfig) -> str:
+def save_policy(run_dir: str, params: dict, cfg: config.TrainConfig) -> str:
     """The final policy parameters (actor or Q-network) and the config beside them.
 
     With `cfg.num_seeds` > 1, `params` holds every seed stacked on a leading axis."""
@@ -332,7 +332,7 @@ def save_policy(run_dir: str, params: dict, cfg: C.TrainConfig) -> str:
     ck.save(os.path.join(path, "params"), {key: params[key]})
     ck.wait_until_finished()
     with open(os.path.join(path, "config.yaml"), "w") as f:
-        f.write(C.to_yaml(cfg))
+        f.write(config.to_yaml(cfg))
     return path
 
 
@@ -345,9 +345,9 @@ def _policy_dir(path: str) -> str:
     return path
 
 
-def policy_config(path: str) -> C.TrainConfig:
+def policy_config(path: str) -> config.TrainConfig:
     """The TrainConfig a saved policy was trained with, read without loading (or compiling) anything."""
-    return C.from_yaml(os.path.join(_policy_dir(path), "config.yaml"))
+    return config.from_yaml(os.path.join(_policy_dir(path), "config.yaml"))
 
 
 def load_policy(path: str):
@@ -360,8 +360,8 @@ def load_policy(path: str):
       ValueError: no policy there.
     """
     path = _policy_dir(path)
-    cfg = C.from_yaml(os.path.join(path, "config.yaml"))
-    tr = T.make_trainer(cfg)
+    cfg = config.from_yaml(os.path.join(path, "config.yaml"))
+    tr = train.make_trainer(cfg)
     ck = _checkpointer()
     keys = jax.random.split(jax.random.PRNGKey(0), cfg.num_seeds)
     init = jax.vmap(tr.init) if cfg.num_seeds > 1 else (lambda k: tr.init(k[0]))
@@ -375,8 +375,8 @@ def _finite(tree) -> bool:
     return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating))
 
 
-def default_run_dir(cfg: C.TrainConfig) -> str:
-    scen = "+".join(os.path.splitext(os.path.basename(n))[0] for n in C.scenario_names(cfg.scenario))
+def default_run_dir(cfg: config.TrainConfig) -> str:
+    scen = "+".join(os.path.splitext(os.path.basename(n))[0] for n in config.scenario_names(cfg.scenario))
     return os.path.join("runs", f"{cfg.algo}-{scen}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
 
 
@@ -388,11 +388,11 @@ def enable_compilation_cache() -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-def _jitted(cfg: C.TrainConfig, train_keys: jax.Array, log):
+def _jitted(cfg: config.TrainConfig, train_keys: jax.Array, log):
     """Jitted (init, chunk, evaluate) over the run's seeds: vmapped for several seeds, else sharded
     over the local devices' 'data' mesh when there are several. Builds; compiles nothing."""
-    mesh = T.data_mesh(cfg.num_envs) if cfg.num_seeds == 1 else None  # Seeds are vmapped on one device.
-    tr = T.make_trainer(cfg, mesh)
+    mesh = train.data_mesh(cfg.num_envs) if cfg.num_seeds == 1 else None  # Seeds are vmapped on one device.
+    tr = train.make_trainer(cfg, mesh)
     if cfg.num_seeds > 1:
         init, chunk, evaluate = jax.vmap(tr.init), jax.vmap(tr.chunk), jax.vmap(tr.evaluate)
     else:
@@ -409,13 +409,13 @@ def _chunk_row(m: dict, num_seeds: int) -> tuple[dict, dict | None]:
     """A chunk's summed metrics as one row (the mean over seeds) and, for several seeds, every
     seed's value by key (for bands in figures)."""
     if num_seeds == 1:
-        return T.summarize({k: np.sum(v) for k, v in m.items()}), None
-    seeds = [T.summarize({k: np.sum(v[s]) for k, v in m.items()}) for s in range(num_seeds)]
+        return train.summarize({k: np.sum(v) for k, v in m.items()}), None
+    seeds = [train.summarize({k: np.sum(v[s]) for k, v in m.items()}) for s in range(num_seeds)]
     row = {k: float(np.mean([r[k] for r in seeds])) for k in seeds[0]}
     return row, {k: [float(r[k]) for r in seeds] for k in seeds[0]}
 
 
-def _stop_if_not_finite(row: dict, ts: T.TrainState, chunk_idx: int, run_dir: str, log) -> None:
+def _stop_if_not_finite(row: dict, ts: train.TrainState, chunk_idx: int, run_dir: str, log) -> None:
     """Raise NonFiniteError (naming the last good checkpoint) on a NaN/Inf loss or parameter."""
     if math.isfinite(row["training/critic_loss"]) and math.isfinite(row["training/actor_loss"]) and _finite(ts.params):
         return
@@ -436,14 +436,14 @@ def _log_row(row: dict, metrics_path: str, writer) -> None:
             writer.add_scalar(k, v, row["env_steps"])
 
 
-def _train(cfg: C.TrainConfig, run_dir: str, ts: T.TrainState, chunks: range, chunk, evaluate, log):
+def _train(cfg: config.TrainConfig, run_dir: str, ts: train.TrainState, chunks: range, chunk, evaluate, log):
     """Train `chunks`, logging every one and evaluating and checkpointing on cadence (and at the
     run's last chunk, which also saves the policy). Returns (state, last evaluation, compile+first
     chunk seconds)."""
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
-    S, per_chunk, n_chunks = cfg.num_seeds, cfg.chunk_steps * cfg.num_envs, T.num_chunks(cfg)
+    S, per_chunk, n_chunks = cfg.num_seeds, cfg.chunk_steps * cfg.num_envs, train.num_chunks(cfg)
     metrics_path = os.path.join(run_dir, "metrics.jsonl")
     writer = SummaryWriter(os.path.join(run_dir, "tb"))
     bar = tqdm(total=n_chunks * per_chunk, initial=chunks.start * per_chunk, unit="step", unit_scale=True,
@@ -488,7 +488,7 @@ def _train(cfg: C.TrainConfig, run_dir: str, ts: T.TrainState, chunks: range, ch
     return ts, last_eval, compile_s
 
 
-def run(cfg: C.TrainConfig, log=print) -> dict[str, Any]:
+def run(cfg: config.TrainConfig, log=print) -> dict[str, Any]:
     """Train according to `cfg`, or continue the run `cfg.resume` (see the module docstring).
 
     Returns:
@@ -501,7 +501,7 @@ def run(cfg: C.TrainConfig, log=print) -> dict[str, Any]:
     plan = plan_resume(cfg) if cfg.resume else None
     start_chunk = 0 if plan is None else int(plan.mark["chunk"]) + 1
     cfg = cfg if plan is None else plan.config
-    n_chunks = T.num_chunks(cfg)
+    n_chunks = train.num_chunks(cfg)
     if plan is not None and start_chunk >= n_chunks and _policy_current(plan):
         log(f"nothing left to train: {plan.run_dir} has trained {start_chunk} chunks "
             f"({start_chunk * cfg.chunk_steps * cfg.num_envs} transitions) and total_steps={cfg.total_steps} "
@@ -526,7 +526,7 @@ def run(cfg: C.TrainConfig, log=print) -> dict[str, Any]:
         last_eval, compile_s = _last_eval(os.path.join(run_dir, "metrics.jsonl")), None
     timing = f"compile+first chunk: {compile_s:.1f}s, " if compile_s is not None else ""
     log(f"{timing}total wall time {time.perf_counter() - t_start:.1f}s")
-    log(f"final evaluation on {C.eval_scenario_of(cfg)} (deterministic policy, {cfg.eval_envs} copies x "
+    log(f"final evaluation on {config.eval_scenario_of(cfg)} (deterministic policy, {cfg.eval_envs} copies x "
         f"{cfg.eval_steps} steps): success_rate={last_eval.get('success_rate', float('nan')):.3f} "
         f"collision_rate={last_eval.get('collision_rate', float('nan')):.3f} "
         f"timeout_rate={last_eval.get('timeout_rate', float('nan')):.3f} goals={last_eval.get('goals', 0):.0f}")
