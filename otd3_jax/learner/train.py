@@ -7,6 +7,10 @@ column and runs `updates_per_step` gradient updates. The Python driver (`otd3_ja
 jitted chunks and does logging, evaluation and checkpoints in between; `train(key)` runs every chunk
 inside one jittable, vmappable function (many seeds in one program).
 
+This module is the loop every algorithm shares (collection, buffer, curriculum, evaluation); each
+algorithm's networks, exploration and update live in its own module behind `types.Agent`
+(`td3.py` for otd3 and td3, `dqn.py`), picked by `AGENTS[cfg.algo]`.
+
 The learner needs only brax's `Env` interface (`reset`, `step`, `observation_size`, `action_size`,
 `info["truncation"]`); `info["last_obs"]` is used as the true next observation when present, and
 hindsight relabelling additionally needs the env's goal functions (`achieved_goal`, `relabel`,
@@ -59,7 +63,7 @@ class Trainer(NamedTuple):
     chunk: Callable  # TrainState -> (TrainState, metrics dict of sums)
     evaluate: Callable  # (params, key) -> metrics dict
     policy: Callable  # (params, obs) -> action, deterministic
-    update: Callable  # (TrainState, key) -> (TrainState, metrics): one gradient update
+    update: Callable  # (TrainState, key) -> (TrainState, metrics): one gradient update of the agent
     stages: tuple  # ScenarioData per curriculum stage
     mesh: Any  # jax.sharding.Mesh over the 'data' axis, or None on one device
     state_sharding: Callable  # TrainState -> pytree of NamedSharding (None without a mesh)
