@@ -39,3 +39,14 @@ def test_pretrained_policy_loads_and_acts(folder, algo):
 def test_load_policy_rejects_a_folder_without_one(tmp_path):
     with pytest.raises(ValueError, match="holds no policy"):
         load_policy(str(tmp_path))
+
+
+def test_pretrained_otd3_plus_is_its_preset():
+    """pretrained/otd3-plus was trained by `preset=otd3-plus num_seeds=3`: its saved config is the
+    preset's in every key but where the run lived and its logging."""
+    from otd3_jax.learner.config import parse_overrides
+    from otd3_jax.learner.run import config_changes, policy_config
+
+    saved = policy_config(os.path.join(ROOT, "otd3-plus"))
+    preset = parse_overrides(["preset=otd3-plus", "num_seeds=3", "progress=false"])
+    assert config_changes(saved, preset) == {}
