@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"== training {name} ({cfg.seeds} seed(s)) ==", flush=True)
                 run(tcfg)
         out = success_vs_time({n: c.run_dir for n, c in configs.items()}, os.path.join(cfg.out_dir, "success_vs_time.png"),
-                              title=f"{cfg.scenario}: in-training evaluation, {cfg.seeds} seed(s) per preset")
+                              title=f"{cfg.scenario}: in-training evaluation ({cfg.eval_every} chunks apart)")
         print(f"figure written to {out}")
         return 0
 

@@ -265,8 +265,11 @@ def training_curves(runs: dict[str, str], path: str) -> str:
 
 # ---------------------------------------------------------------------------------- comparison bars
 def success_vs_time(runs: dict[str, str], path: str, key: str = "eval/success_rate", title: str = "") -> str:
-    """Evaluation success (%) against training wall time (min) for runs {label: run_dir}: the in-training
-    monitor's values, mean line and min-max band over seeds, unsmoothed (one point per evaluation)."""
+    """Evaluation success (%) against training wall time per seed (min) for runs {label: run_dir}: the
+    in-training monitor's values, mean line and min-max band over seeds, unsmoothed (one point per
+    evaluation). A run of S seeds in one program is charged its wall time / S per seed."""
+    from otd3_jax.learner.config import from_yaml
+
     fig = _figure((6.4, 4.0))
     ax = fig.add_subplot(1, 1, 1)
     colors = label_colors(list(runs))
@@ -274,12 +277,13 @@ def success_vs_time(runs: dict[str, str], path: str, key: str = "eval/success_ra
         rows = [r for r in _read_metrics(run_dir) if isinstance(r.get(key), (int, float))]
         if not rows:
             raise ValueError(f"{run_dir}: no {key!r} in its metrics (was it evaluated during training?)")
-        t = np.array([_num(r["time_s"]) for r in rows]) / 60.0
+        seeds_run = from_yaml(os.path.join(run_dir, "config.yaml")).num_seeds
+        t = np.array([_num(r["time_s"]) for r in rows]) / 60.0 / seeds_run
         _, y, seeds = _series(rows, key)
-        ax.plot(t, 100 * y, color=colors[label], lw=1.6, marker="o", ms=3, label=label)
+        ax.plot(t, 100 * y, color=colors[label], lw=1.6, marker="o", ms=3, label=f"{label} ({seeds_run} seed(s))")
         if seeds is not None:
             ax.fill_between(t, 100 * np.nanmin(seeds, 1), 100 * np.nanmax(seeds, 1), color=colors[label], alpha=0.18, lw=0)
-    ax.set_xlabel("training wall time (min)")
+    ax.set_xlabel("training wall time per seed (min)")
     ax.set_ylabel("success % (" + key.split("/")[-1].replace("_rate", "") + ")")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
