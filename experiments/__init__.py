@@ -24,3 +24,13 @@ def main_of(body, argv: list[str] | None, doc: str | None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+
+
+def check_run_dir(run_dir: str) -> None:
+    """ValueError unless `run_dir` is given and exists (a run directory or a policy folder)."""
+    import os
+
+    if not run_dir:
+        raise ValueError("run_dir= is required (a run directory or a policy folder such as pretrained/otd3)")
+    if not os.path.exists(run_dir):
+        raise ValueError(f"run_dir={run_dir!r} does not exist")

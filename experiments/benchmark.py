@@ -27,7 +27,7 @@ import os
 import sys
 from dataclasses import dataclass
 
-from experiments import main_of
+from experiments import check_run_dir, main_of
 
 
 @dataclass
@@ -47,10 +47,7 @@ def parse(argv: list[str]) -> BenchmarkConfig:
     from otd3_jax.splits import SPLITS
 
     cfg = merge_overrides(BenchmarkConfig, argv, what="argument")
-    if not cfg.run_dir:
-        raise ValueError("run_dir= is required (a run directory or a policy folder such as pretrained/otd3)")
-    if not os.path.exists(cfg.run_dir):
-        raise ValueError(f"run_dir={cfg.run_dir!r} does not exist")
+    check_run_dir(cfg.run_dir)
     if cfg.split not in SPLITS:
         raise ValueError(f"split={cfg.split!r} is invalid: must be one of {sorted(SPLITS)}")
     if cfg.policy not in ("trained", "hint", "dwa"):

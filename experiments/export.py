@@ -23,7 +23,7 @@ import os
 import sys
 from dataclasses import dataclass
 
-from experiments import main_of
+from experiments import check_run_dir, main_of
 
 
 @dataclass
@@ -41,10 +41,7 @@ def parse(argv: list[str]) -> ExportConfig:
     from otd3_jax.learner.config import merge_overrides
 
     cfg = merge_overrides(ExportConfig, argv, what="argument")
-    if not cfg.run_dir:
-        raise ValueError("run_dir= is required (a run directory or a policy folder such as pretrained/otd3)")
-    if not os.path.exists(cfg.run_dir):
-        raise ValueError(f"run_dir={cfg.run_dir!r} does not exist")
+    check_run_dir(cfg.run_dir)
     if cfg.format not in FORMATS:
         raise ValueError(f"format={cfg.format!r} is invalid: must be one of {FORMATS}")
     if cfg.engine not in ENGINES:
