@@ -1,4 +1,4 @@
-"""The held-out benchmark: one policy on a whole split (SPEC D11), one table.
+"""The held-out benchmark: one policy on a whole split (docs/method.md D11), one table.
 
     python -m experiments.benchmark run_dir=pretrained/otd3 split=dev
     python -m experiments.benchmark run_dir=pretrained/otd3-path-ahead split=test

@@ -1,4 +1,4 @@
-"""Evaluate a trained policy with the protocol of SPEC §4 and write its tables.
+"""Evaluate a trained policy with the protocol of docs/method.md §4 and write its tables.
 
     python -m experiments.evaluate run_dir=pretrained/otd3 scenario=all
     python -m experiments.evaluate run_dir=runs/<run> scenario=eval-2 targets=100 copies=16 seed=0 out_dir=eval/mine
@@ -22,6 +22,7 @@ several seeds is evaluated seed by seed and its interval is over seeds, otherwis
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import time
@@ -51,8 +52,8 @@ def parse(argv: list[str]) -> EvalConfig:
     from otd3_jax.learner.config import merge_overrides
 
     env = tuple(a for a in argv if a.startswith("env."))
-    cfg = merge_overrides(EvalConfig, [a for a in argv if not a.startswith("env.")], what="argument")
-    cfg.env = env
+    cfg = dataclasses.replace(merge_overrides(EvalConfig, [a for a in argv if not a.startswith("env.")],
+                                              what="argument"), env=env)
     if not cfg.run_dir:
         raise ValueError("run_dir= is required (a run directory or a policy folder such as pretrained/otd3)")
     if not os.path.exists(cfg.run_dir):
@@ -63,7 +64,7 @@ def parse(argv: list[str]) -> EvalConfig:
         raise ValueError(f"copies={cfg.copies} is invalid: must be >= 1")
     from otd3_jax.splits import check_not_test, check_not_test_seed
 
-    check_not_test_seed(cfg.seed)  # The test split runs through experiments.benchmark only (SPEC D11).
+    check_not_test_seed(cfg.seed)  # The test split runs through experiments.benchmark only (docs/method.md D11).
     check_not_test(cfg.scenario, "scenario")
     if cfg.policy not in POLICIES:
         raise ValueError(f"policy={cfg.policy!r} is invalid: must be one of {POLICIES}")
@@ -86,7 +87,7 @@ def scenarios_of(name: str) -> list[str]:
 
 def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies: int = 16, seed: int = 0,
                     log=print, env_overrides: tuple[str, ...] = (), scripted: bool | str = False,
-                    seeds: tuple[int, ...] | None = None, list_targets: int = 25) -> dict:
+                    seeds: tuple[int, ...] | None = None, list_targets: int = 25, progress: bool = True) -> dict:
     """Run the protocol for the policy at `path` on each scenario.
 
     `env_overrides`: `env.<option>=<value>` pairs changing the env options the policy trained with.
@@ -103,6 +104,7 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
     """
     import jax
     import jax.numpy as jnp
+    from tqdm import tqdm
 
     import otd3_jax.env
     from otd3_jax.env.scenarios import LAYOUT_LISTS
@@ -129,6 +131,8 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
     envs = [otd3_jax.env.make(group[0], share_with=tuple(group), **env_kwargs(cfg)) for group in groups]
     params, _, trained = (None, None, None) if scripted else load_policy(path)
     out: dict = {"_config": cfg, "_env": envs[0]}
+    bar = tqdm(total=len(scenarios), desc="evaluating", unit="scenario", disable=not progress, dynamic_ncols=True)
+    say = bar.write if log is print else log  # Lines above the bar, not through it.
     for group, env in zip(groups, envs):
         policy = scripted_policy(env, scripted) if scripted else trained  # The network does not depend on the env.
         for name in group:
@@ -140,12 +144,15 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
             protocol = jax.vmap(make_protocol(env, policy, targets=n_targets, copies=n_copies), in_axes=(None, 0, None))
             if cfg.num_seeds > 1 and not scripted:  # Same evaluation keys for every seed: common random numbers.
                 protocol = jax.vmap(protocol, in_axes=(0, None, None))
+            bar.set_postfix_str(f"{name} (compiling, then {n_copies} copies x {n_targets} targets)")
             t0 = time.perf_counter()
             keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
             runs = jax.device_get(jax.jit(protocol)(params, keys, data))  # (..., eval seeds, copies, targets)
             out[name] = Attempts(*(x.reshape(*x.shape[:-3], -1, x.shape[-1]) for x in runs))  # Pool the copies.
-            log(f"{name}: {n_copies} copies x {n_targets} targets x {len(seeds)} evaluation seed(s) "
+            say(f"{name}: {n_copies} copies x {n_targets} targets x {len(seeds)} evaluation seed(s) "
                 f"in {time.perf_counter() - t0:.1f}s")
+            bar.update(1)
+    bar.close()
     return out
 
 

@@ -1,5 +1,5 @@
 """Reproduce the paper's comparison (Table 2, Figs. 6–15): train O-TD3, TD3 and DQN and the O-TD3
-ablations, evaluate them all with the protocol of SPEC §4 and write a report folder.
+ablations, evaluate them all with the protocol of docs/method.md §4 and write a report folder.
 
     python -m experiments.reproduce                     # full: 3 seeds per config, ablations (hours on 2 cores)
     python -m experiments.reproduce quick=true          # a first look in minutes (1 seed, short runs, no ablations)
@@ -11,7 +11,7 @@ from CONFIGS), targets / copies / eval_seed (evaluation), out_dir (default repor
 
 Every configuration trains all its seeds vmapped in one compiled program (`num_seeds`), on the same
 budget, the paper's curriculum (`train-static`, then the training mixture) and the same observation;
-the presets differ only where SPEC §5 says they do. A configuration whose `policy/` already exists
+the presets differ only where docs/method.md §5 says they do. A configuration whose `policy/` already exists
 under <out_dir>/runs/ is not retrained (rerun the command to finish an interrupted report).
 
 The report folder: `report.md` (our table beside the paper's Table 2, the ablations, wall times,

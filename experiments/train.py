@@ -4,19 +4,34 @@
     python -m experiments.train algo=td3 seed=1 num_envs=512 total_steps=2000000
     python -m experiments.train preset=otd3-plus num_seeds=3  # a named preset (NAMED_PRESETS in config.py)
     python -m experiments.train learner.batch_size=256 env.num_beams=180 run_dir=runs/mine
-    python -m experiments.train resume=runs/mine         # continue a run exactly, from its config.yaml
+    python -m experiments.train checkpoint_buffer=true run_dir=runs/mine   # checkpoints that resume bitwise
+    python -m experiments.train resume=runs/mine         # continue a run from its latest checkpoint
     python -m experiments.train resume=runs/mine total_steps=2000000   # ... for longer
 
 Resume continues a run in its own directory from its latest checkpoint, with the run's saved
 config.yaml as the base: only total_steps, eval_every, eval_envs, eval_steps, checkpoint_every,
-checkpoint_buffer and progress may be given with it (`RESUME_OVERRIDES` in otd3_jax/learner/run.py
-says why); any other key is an error before anything compiles.
+checkpoint_buffer, keep_checkpoints and progress may be given with it (`RESUME_OVERRIDES` in
+otd3_jax/learner/run.py says why); any other key is an error before anything compiles. A resume is
+bitwise the uninterrupted run when its checkpoints hold the replay buffer (checkpoint_buffer=true);
+otherwise the buffer refills from the restored policy (a warning says so).
+
+What a run prints: the resolved config (also saved as <run_dir>/config.yaml), "compiling ..." while
+the training chunk and the evaluation compile (minutes on a CPU the first time; JAX's cache makes
+a rerun quick), then a progress bar over env transitions whose rate and ETA count training only:
+  sps      env transitions per second over all copies (and seeds), last chunk
+  success  share of the episodes that ended in the last chunk that reached their goal (training
+           policy, exploration noise on, training scenarios)
+  eval     success rate of the last evaluation (deterministic policy on eval_scenario, eval_envs
+           copies x eval_steps steps; episodes still running at the end are not counted)
+  stage    curriculum stage (0: first scenario, 1: the training scenario)
+The run directory holds metrics.jsonl (a row per chunk), tb/ (TensorBoard), the newest
+keep_checkpoints checkpoints and, at the end, policy/ (what evaluate, benchmark and export read).
 
 Top-level keys: preset algo scenario eval_scenario seed num_seeds num_envs total_steps buffer_size
 learning_starts chunk_steps eval_every eval_envs eval_steps checkpoint_every checkpoint_buffer
-run_dir resume progress; nested groups: env.* learner.* her.* curriculum.* (see
+keep_checkpoints run_dir resume progress; nested groups: env.* learner.* her.* curriculum.* (see
 otd3_jax/learner/config.py for every key with its meaning). An unknown key or a bad value is an
-error before anything compiles.
+error before anything compiles (with the nearest key: "did you mean 'learner.batch_size'?").
 """
 
 from __future__ import annotations
@@ -26,7 +41,7 @@ import sys
 from experiments import command_args
 
 
-def _config(argv: list[str]):
+def parse(argv: list[str]):
     """The TrainConfig of the command line: the overrides on the preset, or with `resume=<run>` on
     that run's saved config. Raises ValueError for a bad override or a run that cannot resume."""
     resume = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]
@@ -44,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv is None:
         return 0
     try:
-        cfg = _config(argv)
+        cfg = parse(argv)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -1,4 +1,4 @@
-"""The evaluation protocol of SPEC §4: consecutive targets with a deterministic policy, and its tables.
+"""The evaluation protocol of docs/method.md §4: consecutive targets with a deterministic policy, and its tables.
 
 One robot per env copy attempts `targets` consecutive goals; an attempt ends on arrival (success),
 on a collision (a failure, split into static and pedestrian; the robot respawns and goes on with the
@@ -387,7 +387,7 @@ def write_tables(rows: dict[str, dict[str, tuple[float, float]]], out_dir: str, 
 # ---------------------------------------------------------------------------------- trajectories
 def goal_sequence(env, key: jax.Array, scenario, n: int) -> tuple[jax.Array, Any]:
     """A fixed sequence of n goals (n, 2) in a scene drawn from `key`, each from the previous one
-    (SPEC D8's rule), and the first state: the same targets for every policy compared."""
+    (docs/method.md D8's rule), and the first state: the same targets for every policy compared."""
     from otd3_jax.env.env import sample_goal
 
     st = env.reset_with(key, scenario)

@@ -611,7 +611,7 @@ def _slug(label: str) -> str:
 
 
 def policy_gifs(runs: dict[str, str], scenarios: list[str], out_dir: str, seed: int = 0,
-                steps: int = 200) -> list[str]:
+                steps: int = 200, progress: bool = True) -> list[str]:
     """A GIF per policy and one paths figure per scenario, every policy through the same goals.
 
     Each label's policy is loaded once (`load_policy`; seed 0 of a multi-seed run). One env,
@@ -630,6 +630,7 @@ def policy_gifs(runs: dict[str, str], scenarios: list[str], out_dir: str, seed: 
       out_dir: output folder.
       seed: key of the scenes, goals and pedestrians.
       steps: actions per rollout (GIFs have steps + 1 frames).
+      progress: a progress bar over the rollouts, GIFs and figures.
     Returns:
       The written paths, scenario by scenario: each label's GIF, then paths.png.
     Raises:
@@ -660,8 +661,12 @@ def policy_gifs(runs: dict[str, str], scenarios: list[str], out_dir: str, seed: 
         s = _slug(label)
         slugs[label] = s if s not in slugs.values() else f"{s}_{len(slugs)}"
 
+    from tqdm import tqdm
+
     key = jax.random.PRNGKey(seed)
     written: list[str] = []
+    bar = tqdm(total=len(scenarios) * (len(envs) + len(runs) + 1), desc="GIFs", unit="file", disable=not progress,
+               dynamic_ncols=True)
     for name in scenarios:
         scen = _scenario_name(name)
         folder = os.path.join(out_dir, scen)
@@ -669,7 +674,9 @@ def policy_gifs(runs: dict[str, str], scenarios: list[str], out_dir: str, seed: 
         goals, rollouts = None, {}
         for _, env, labels in envs:
             data = env.scenario_data(name)
+            bar.set_postfix_str(f"{scen}: rolling out {', '.join(labels)}")
             g, rs = trajectories(env, {lab: policies[lab] for lab in labels}, data, key, steps=steps)
+            bar.update(1)
             if goals is None:
                 goals = g
             elif g.shape != goals.shape or not np.allclose(g, goals, atol=1e-5):
@@ -678,11 +685,15 @@ def policy_gifs(runs: dict[str, str], scenarios: list[str], out_dir: str, seed: 
             rollouts.update(rs)
         for label in runs:
             gif = os.path.join(folder, f"{slugs[label]}.gif")
+            bar.set_postfix_str(f"{scen}: drawing {label}")
             viewer.save_gif(rollouts[label], env_of[label].params, gif)
             written.append(gif)
+            bar.update(1)
         written.append(paths_and_profiles(envs[0][1], goals, {lab: rollouts[lab] for lab in runs},
                                           os.path.join(folder, "paths.png"),
                                           title=f"{scen}: {len(goals)} goals in order, {steps} steps, seed {seed}"))
+        bar.update(1)
+    bar.close()
     return written
 
 

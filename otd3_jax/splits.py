@@ -1,4 +1,4 @@
-"""The development / test split (SPEC D11), in one place that every tool reads.
+"""The development / test split (docs/method.md D11), in one place that every tool reads.
 
 Choosing anything (a configuration, a coefficient, a checkpoint) uses the dev split: evaluation seed
 0 on eval-1/2/3 and the 32 `procgen-dev` layouts. Reported numbers use the test split: the evaluation
@@ -29,7 +29,7 @@ def check_not_test(scenario: str, what: str) -> None:
     """ValueError if a scenario value (a name, a path or a mixture "a+b") uses a test-only scenario."""
     bad = [s for s in scenario.split("+") if s in TEST_SCENARIOS]
     if bad:
-        raise ValueError(f"{what}={scenario!r} uses {bad}, which is held out for reported numbers (SPEC D11): "
+        raise ValueError(f"{what}={scenario!r} uses {bad}, which is held out for reported numbers (docs/method.md D11): "
                          f"tune on 'procgen-dev', report with `python -m experiments.benchmark split=test`")
 
 
@@ -37,4 +37,4 @@ def check_not_test_seed(seed: int, what: str = "seed") -> None:
     """ValueError if an evaluation seed is one of the test split's."""
     if seed in TEST_SEEDS:
         raise ValueError(f"{what}={seed} is a test-split evaluation seed {TEST_SEEDS}, held out for reported numbers "
-                         f"(SPEC D11): use another, or `python -m experiments.benchmark split=test`")
+                         f"(docs/method.md D11): use another, or `python -m experiments.benchmark split=test`")

@@ -1,4 +1,4 @@
-"""The environment (SPEC D1-D10): episode semantics, invariants over long random rollouts, vectorisation,
+"""The environment (docs/method.md D1-D10): episode semantics, invariants over long random rollouts, vectorisation,
 determinism, relabelling, the safety filter and the social-force crowd.
 
 Compiling `step` costs tens of seconds on a 2-core CPU, so every test here shares two compiled programs:

@@ -1,4 +1,4 @@
-"""The evaluation protocol (SPEC §4) on scripted policies whose outcome is known, its statistics and tables."""
+"""The evaluation protocol (docs/method.md §4) on scripted policies whose outcome is known, its statistics and tables."""
 
 import math
 import os

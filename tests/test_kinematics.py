@@ -1,4 +1,4 @@
-"""Kinematics (SPEC §1 eqs. 16-17, D1): the paper's F, its inverse, saturation, action modes, integration."""
+"""Kinematics (docs/method.md §1 eqs. 16-17, D1): the paper's F, its inverse, saturation, action modes, integration."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Lidar (SPEC D8): analytic cases, beam convention, occlusion, pedestrians, noise, and a brute-force reference."""
+"""Lidar (docs/method.md D8): analytic cases, beam convention, occlusion, pedestrians, noise, and a brute-force reference."""
 
 from __future__ import annotations
 

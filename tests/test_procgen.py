@@ -1,4 +1,4 @@
-"""Procedural layouts (otd3_jax.env.procgen), the layout lists, and the dev / test split (SPEC D11)."""
+"""Procedural layouts (otd3_jax.env.procgen), the layout lists, and the dev / test split (docs/method.md D11)."""
 
 from __future__ import annotations
 

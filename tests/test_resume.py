@@ -22,7 +22,8 @@ with open(OPEN, "w") as _f:
 
 TINY = [f"scenario={OPEN}", "algo=td3", "num_envs=8", "chunk_steps=5", "env.num_beams=36", "env.obs_bins=12",
         "learner.hidden=[16]", "learner.batch_size=32", "buffer_size=512", "learning_starts=40", "eval_envs=4",
-        "eval_steps=10", "eval_every=0", "checkpoint_every=2", "progress=false", "curriculum.enabled=false"]
+        "eval_steps=10", "eval_every=0", "checkpoint_every=2", "checkpoint_buffer=true", "progress=false",
+        "curriculum.enabled=false"]
 CHUNK = 8 * 5  # Transitions per chunk.
 PRETRAINED = os.path.join(os.path.dirname(__file__), "..", "pretrained", "otd3")
 
@@ -238,3 +239,33 @@ def test_eval_keys_differ_from_every_training_key(tmp_path, monkeypatch):
     assert len(train_keys) == 3 and len(eval_keys) == 3
     assert not set(eval_keys) & set(train_keys), (eval_keys, train_keys)
     assert len(set(eval_keys)) == 3 and len(set(train_keys)) == 3
+
+
+def test_only_the_newest_checkpoints_are_kept(tmp_path):
+    """keep_checkpoints: after saving chunk 4 with keep=2, checkpoints 3 and 4 stay; a later one (left by
+    a run stopped after it and resumed from an earlier one) is not touched; keep=0 keeps all."""
+    root = tmp_path / "checkpoints"
+    for i in range(6):
+        os.makedirs(root / f"{i:06d}")
+    R._prune_checkpoints(str(tmp_path), 4, 2)
+    assert sorted(os.listdir(root)) == ["000003", "000004", "000005"]
+    assert R.config.parse_overrides(["keep_checkpoints=0"]).keep_checkpoints == 0
+    with pytest.raises(ValueError, match="keep_checkpoints=-1"):
+        R.config.parse_overrides(["keep_checkpoints=-1"])
+
+
+def test_a_mistyped_key_names_the_nearest_one():
+    with pytest.raises(ValueError, match="did you mean 'learner.batch_size'"):
+        R.config.parse_overrides(["learner.batchsize=64"])
+    with pytest.raises(ValueError, match="did you mean 'total_steps'"):
+        R.config.parse_overrides(["totl_steps=64"])
+
+
+def test_configs_are_frozen():
+    import dataclasses
+
+    cfg = R.config.parse_overrides(["preset=otd3-plus"])
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.seed = 1  # type: ignore[misc]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.learner.batch_size = 1  # type: ignore[misc]

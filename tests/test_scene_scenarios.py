@@ -1,4 +1,4 @@
-"""Scenes as data (D10), scenario presets (SPEC §3), YAML scenarios, sampling, and eager input validation."""
+"""Scenes as data (D10), scenario presets (docs/method.md §3), YAML scenarios, sampling, and eager input validation."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The navigation environment as a brax `Env`: reset, step, auto-reset (SPEC D1–D10).
+"""The navigation environment as a brax `Env`: reset, step, auto-reset (docs/method.md D1–D10).
 
 One env object holds no state, only static parameters and default data; everything that changes
 lives in `brax.envs.base.State`. Vectorise with `env.step_batch` (= `jax.vmap(env.step)`, faster).
@@ -121,7 +121,7 @@ def merge_step(state: State, out: State) -> State:
 
 
 class NavEnv(Env):
-    """Omnidirectional robot with a 360° lidar among pedestrians (SPEC §1–§3).
+    """Omnidirectional robot with a 360° lidar among pedestrians (docs/method.md §1–§3).
 
     Observation: (observation_size,) float32, see `otd3_jax.env.observation` for the layout.
     Action: (3,) in [-1, 1] for `omni` (vx, vy, omega scaled by v_max, v_max, omega_max) or (2,)

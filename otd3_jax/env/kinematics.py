@@ -1,4 +1,4 @@
-"""Three-wheel omnidirectional kinematics, SPEC §1 (paper eqs. 16–17) and D1.
+"""Three-wheel omnidirectional kinematics, docs/method.md §1 (paper eqs. 16–17) and D1.
 
 Wheels sit at alpha_i = 60°, 180°, 300° around the body centre; the robot's +x axis points between
 wheels 1 and 3. Inverse kinematics: theta_dot_i = (-sin(a_i) vx + cos(a_i) vy + L omega) / r (body

@@ -1,4 +1,4 @@
-"""The 360° lidar: exact ray–segment and ray–circle intersection (SPEC D8).
+"""The 360° lidar: exact ray–segment and ray–circle intersection (docs/method.md D8).
 
 Beam i points at `heading + 2*pi*i/num_beams`, counter-clockwise, with no duplicated endpoint.
 

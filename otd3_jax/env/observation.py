@@ -1,4 +1,4 @@
-"""The observation (paper eq. 19 + the goal, SPEC D8), its documented layout, and goal relabelling.
+"""The observation (paper eq. 19 + the goal, docs/method.md D8), its documented layout, and goal relabelling.
 
 Layout of the flat float32 vector (L = obs_bins, or num_beams when obs_bins = 0):
 

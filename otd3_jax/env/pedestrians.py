@@ -1,4 +1,4 @@
-"""Pedestrians (SPEC D9): discs that walk randomly (default) or by Helbing's social force.
+"""Pedestrians (docs/method.md D9): discs that walk randomly (default) or by Helbing's social force.
 
 `random_walk`: each pedestrian walks towards its own random waypoint at its own preferred speed with
 a small heading noise, and draws a new waypoint on arrival, when its timer runs out, or when the next

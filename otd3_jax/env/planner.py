@@ -25,9 +25,8 @@ and rewarded along (D4's bearing, progress and speed terms), the direction of a 
 need = robot_radius + PATH_MARGIN; with path_clearance > PATH_MARGIN, need = the smaller of the
 clearances of the line's two ends, clipped to [robot_radius + PATH_MARGIN, robot_radius +
 path_clearance]: a line may not pass nearer geometry than where the robot is and where it heads.
-Why (measured, README): driving at the shortest-path hint's waypoint alone reaches 66 % of eval-1's
-targets without pedestrians, the rest stuck where the safety filter refuses a step that grazes a
-doorway post; with path_clearance = 0.4, 99.9 %.
+Why path_clearance: a route that grazes a doorway post is one the safety filter refuses to drive
+(docs/experiments.md has the planner-only runs with and without it).
 """
 
 from __future__ import annotations

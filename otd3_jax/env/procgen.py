@@ -2,7 +2,7 @@
 
 Why: a reactive policy trained on three fixed layouts stalls in a fourth it never saw. `procgen`
 draws a new layout at every respawn (training); `procgen-dev` (32 layouts) and `procgen-test`
-(64 layouts, a disjoint seed range) are fixed lists for choosing and for reporting (SPEC D11).
+(64 layouts, a disjoint seed range) are fixed lists for choosing and for reporting (docs/method.md D11).
 
 One generator serves all three, `generate(seed, bounds, caps)`, a pure jittable function of a uint32
 seed. Training calls it under jit at every respawn with a fresh seed; the fixed lists call it eagerly

@@ -1,4 +1,4 @@
-"""The reward, SPEC D4 (the paper's eq. 22 terms, in the form of the closest public TD3 navigation code).
+"""The reward, docs/method.md D4 (the paper's eq. 22 terms, in the form of the closest public TD3 navigation code).
 
     r = -|e| - omega^2 + (2 d0 / (d0 + d) - 1) - 20 [clearance < 0.22] - 4.84 (1 - v_g / v_max)^2 - 1
 

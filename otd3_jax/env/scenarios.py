@@ -1,4 +1,4 @@
-"""Scenario presets (SPEC §3) and user scenarios from YAML, as scene generators made of data (D10).
+"""Scenario presets (docs/method.md §3) and user scenarios from YAML, as scene generators made of data (D10).
 
 A `ScenarioSpec` is plain Python (lists of geometry, pedestrian settings), validated eagerly so that
 bad input fails before anything compiles. `to_data` turns it into a `ScenarioData` pytree padded to
@@ -7,7 +7,7 @@ centres redrawn at every respawn when `randomize`).
 
 Procedural layouts (`otd3_jax.env.procgen`): `procgen` draws a new layout at every respawn
 (training); `procgen-dev` (32) and `procgen-test` (64) are fixed lists of generated layouts, for
-choosing and for reporting only (SPEC D11). `get_specs` gives every layout of a name; a list spreads
+choosing and for reporting only (docs/method.md D11). `get_specs` gives every layout of a name; a list spreads
 over env copies (copy i in layout i mod count). They are not in `PRESETS` (the default set an env is
 padded for), because their capacities (11 walls, 3 boxes, 10 pedestrians) make every step dearer.
 

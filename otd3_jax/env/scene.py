@@ -1,4 +1,4 @@
-"""Scenes as data (SPEC D10): segments and discs as padded arrays with masks, and distance queries."""
+"""Scenes as data (docs/method.md D10): segments and discs as padded arrays with masks, and distance queries."""
 
 from __future__ import annotations
 

@@ -23,7 +23,7 @@ SAFETY_FALLBACKS = ("stop", "evade")
 
 @dataclasses.dataclass(frozen=True)
 class EnvParams:
-    """Static (compile-time) parameters of the environment. SPEC D1, D2, D8, D9."""
+    """Static (compile-time) parameters of the environment. docs/method.md D1, D2, D8, D9."""
 
     # Robot (D8).
     robot_radius: float = 0.2
@@ -184,7 +184,7 @@ class Pedestrians:
 
 @struct.dataclass
 class RewardCoefs:
-    """Coefficients of the reward, SPEC D4 (array data: changeable without recompiling)."""
+    """Coefficients of the reward, docs/method.md D4 (array data: changeable without recompiling)."""
 
     goal_bonus: jax.Array = struct.field(default_factory=lambda: jnp.float32(2500.0))
     collision_penalty: jax.Array = struct.field(default_factory=lambda: jnp.float32(-2500.0))

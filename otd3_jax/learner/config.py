@@ -1,4 +1,4 @@
-"""Training configuration: typed dataclasses, the presets of SPEC §5, Hydra-style overrides.
+"""Training configuration: typed dataclasses, the presets of docs/method.md §5, Hydra-style overrides.
 
 Overrides use Hydra's syntax (`algo=td3 learner.batch_size=256 env.num_beams=36`) and are merged
 by OmegaConf (Hydra's configuration layer) onto a structured config, so an unknown key or a value
@@ -9,6 +9,7 @@ compiles anything.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -19,10 +20,10 @@ from omegaconf.errors import OmegaConfBaseException
 ALGOS = ("otd3", "td3", "dqn")
 HER_STRATEGIES = ("none", "final", "future")
 ACTION_PRIORS = ("none", "hint", "hint-mix")
-DEMOS = ("none", "hint")
+DEMOS = ("none", "hint", "dwa")
 
 
-@dataclass
+@dataclass(frozen=True)
 class EnvConfig:
     """Environment options passed to `otd3_jax.env.make` (see `EnvParams` for their meaning)."""
 
@@ -49,9 +50,9 @@ class EnvConfig:
     reward: dict[str, float] = field(default_factory=dict)
 
 
-@dataclass
+@dataclass(frozen=True)
 class LearnerConfig:
-    """TD3 / DQN hyperparameters (SPEC D5, §5). The defaults are the td3 preset's: Fujimoto et al.'s
+    """TD3 / DQN hyperparameters (docs/method.md D5, §5). The defaults are the td3 preset's: Fujimoto et al.'s
     values where TD3 has one, plus this trainer's stabilisers (max_grad_norm, reward_scale,
     updates_per_step; LayerNorm in `networks.MLP`), which Fujimoto's TD3 does not have (`preset`)."""
 
@@ -87,8 +88,9 @@ class LearnerConfig:
     # Not in the paper: "hint" regularises the actor towards the hint follower's action (a full-speed
     # step towards the path hint's waypoint) as TD3+BC does towards a dataset's actions
     # (`losses.demo_actor_loss`), at training time only: the policy acts by its network alone.
-    # demo_weight decays linearly to 0 over the first demo_decay of total_steps (0 = constant).
-    # Needs env.path_hint=true, omni actions, a TD3 algo.
+    # "dwa" towards the DWA local planner's action (`otd3_jax.dwa`: it steers by the lidar, towards
+    # the hint's waypoint when observed). demo_weight decays linearly to 0 over the first demo_decay of
+    # total_steps (0 = constant). "hint" needs env.path_hint=true; both omni actions and a TD3 algo.
     demo: str = "none"
     demo_weight: float = 0.0
     demo_decay: float = 0.0
@@ -100,7 +102,7 @@ class LearnerConfig:
     smooth_weight: float = 0.0
     # Safety-filter transitions (D6) are learned as the collision they prevented: this reward and
     # terminal. Without it a filtered policy never sees a collision and learns to push against
-    # obstacles (measured: 70% of actions overridden, 0% success). None = learn them as executed.
+    # obstacles (docs/experiments.md). None = learn them as executed.
     override_reward: float | None = -2500.0
     # DQN only.
     dqn_lr: float = 3e-4
@@ -111,7 +113,7 @@ class LearnerConfig:
     target_update_every: int = 0  # DQN hard target update period in updates; 0 = Polyak with tau.
 
 
-@dataclass
+@dataclass(frozen=True)
 class HerConfig:
     """Hindsight relabelling (D7)."""
 
@@ -128,7 +130,7 @@ class HerConfig:
 PAPER_FIRST_FRACTION = 5000 / 12000
 
 
-@dataclass
+@dataclass(frozen=True)
 class CurriculumConfig:
     """Static -> crowded curriculum (the paper's 5000 then 7000 episodes), as a share of training.
 
@@ -147,7 +149,7 @@ class CurriculumConfig:
     first_episodes: int | None = None
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrainConfig:
     """Everything a run needs; saved as `config.yaml` in the run directory."""
 
@@ -167,7 +169,10 @@ class TrainConfig:
     eval_envs: int = 64
     eval_steps: int = 240  # Steps of each evaluation rollout.
     checkpoint_every: int = 4  # Chunks between checkpoints (0 = only at the end).
-    checkpoint_buffer: bool = True  # Include the replay buffer (exact resume) in checkpoints.
+    # Include the replay buffer in checkpoints: a resume is then bitwise the uninterrupted run; without
+    # it a resume refills the buffer (warned). Off by default: the buffer is most of a checkpoint's size.
+    checkpoint_buffer: bool = False
+    keep_checkpoints: int = 3  # The newest checkpoints kept in the run directory (0 = all).
     run_dir: str = ""  # Default: runs/<algo>-<scenario>-<seed>-<time>.
     resume: str = ""  # A run directory to continue.
     progress: bool = True
@@ -188,7 +193,7 @@ def eval_scenario_of(cfg: "TrainConfig") -> str:
 
 
 def preset(algo: str) -> TrainConfig:
-    """The presets of SPEC §5. Every preset trains through the same learner, so each also carries this
+    """The presets of docs/method.md §5. Every preset trains through the same learner, so each also carries this
     trainer's shared stabilisers, which no source algorithm specifies (all `LearnerConfig` fields):
 
     - LayerNorm after every hidden layer of every network (`networks.MLP`; always on);
@@ -199,7 +204,7 @@ def preset(algo: str) -> TrainConfig:
     - the output layers initialised from U(-3e-3, 3e-3) (`networks.LAST_INIT_SCALE`).
 
     - otd3: the paper's hyperparameters (D5), HER final (D7), safety filter (D6), curriculum.
-    - td3: TD3 (Fujimoto et al. 2018: its loss, and the defaults SPEC §5 names: 256-256, lr 3e-4,
+    - td3: TD3 (Fujimoto et al. 2018: its loss, and the defaults docs/method.md §5 names: 256-256, lr 3e-4,
       tau 0.005, batch 256, smoothing 0.2 / clip 0.5, delay 2, exploration 0.1) with the shared
       stabilisers above: Fujimoto's TD3 has no LayerNorm, no gradient clipping, no reward scaling and
       one update per transition. No HER, no filter, no curriculum.
@@ -207,24 +212,21 @@ def preset(algo: str) -> TrainConfig:
     """
     if algo not in ALGOS:
         raise ValueError(f"algo={algo!r}: must be one of {ALGOS}")
-    cfg = TrainConfig(algo=algo)
     if algo == "otd3":
         # The paper's hyperparameters (§4): batch 1024, gamma 0.99, lr 0.003, tau 0.003,
         # "policy noise 2" (= 0.2, D5), policy update frequency 2; HER final (D7), safety filter (D6).
-        cfg.learner = LearnerConfig(batch_size=1024, discount=0.99, actor_lr=3e-3, critic_lr=3e-3, tau=0.003,
-                                    policy_noise=0.2, noise_clip=0.5, policy_delay=2)
-        cfg.her = HerConfig(strategy="final", k=1)
-        cfg.env.safety_filter = True
-        cfg.curriculum = CurriculumConfig(enabled=True)
-    elif algo == "td3":
+        return TrainConfig(algo=algo, learner=LearnerConfig(batch_size=1024, discount=0.99, actor_lr=3e-3,
+                                                            critic_lr=3e-3, tau=0.003, policy_noise=0.2,
+                                                            noise_clip=0.5, policy_delay=2),
+                           her=HerConfig(strategy="final", k=1), env=EnvConfig(safety_filter=True),
+                           curriculum=CurriculumConfig(enabled=True))
+    if algo == "td3":
         # Fujimoto et al. 2018's loss and hyperparameters (256-256, lr 3e-4, tau 0.005, batch 256,
         # smoothing 0.2/0.5, delay 2, exploration 0.1) plus the shared stabilisers (docstring): not
         # Fujimoto's exact TD3, which has no LayerNorm, clipping or reward scale and 1 update per
         # transition. Numbers kept as they are: pretrained/td3 was trained with them.
-        cfg.learner = LearnerConfig()
-    else:
-        cfg.learner = LearnerConfig(batch_size=256, tau=0.005)
-    return cfg
+        return TrainConfig(algo=algo, learner=LearnerConfig())
+    return TrainConfig(algo=algo, learner=LearnerConfig(batch_size=256, tau=0.005))
 
 
 def _check(name: str, ok: bool, allowed: str, value: Any) -> None:
@@ -251,6 +253,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("eval_envs", cfg.eval_envs >= 1, ">= 1", cfg.eval_envs)
     _check("eval_steps", cfg.eval_steps >= 1, ">= 1", cfg.eval_steps)
     _check("checkpoint_every", cfg.checkpoint_every >= 0, ">= 0", cfg.checkpoint_every)
+    _check("keep_checkpoints", cfg.keep_checkpoints >= 0, ">= 0 (0 keeps all)", cfg.keep_checkpoints)
     L = cfg.learner
     _check("learner.hidden", len(L.hidden) >= 1 and all(h >= 1 for h in L.hidden), "a non-empty list of widths >= 1", L.hidden)
     _check("learner.batch_size", L.batch_size >= 1, ">= 1", L.batch_size)
@@ -287,7 +290,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("learner.n_step", L.n_step == 1 or cfg.her.strategy == "none",
            f"1 with her.strategy={cfg.her.strategy!r} (a relabelled goal changes every reward of the run)", L.n_step)
     _check("learner.demo", L.demo in DEMOS, f"one of {DEMOS}", L.demo)
-    _check("learner.demo", L.demo == "none" or hint_follower, needs_follower, L.demo)
+    _check("learner.demo", L.demo != "hint" or hint_follower, needs_follower, L.demo)
+    _check("learner.demo", L.demo != "dwa" or (cfg.env.action_mode == "omni" and cfg.algo != "dqn"),
+           f"'none' or 'hint' unless env.action_mode='omni' and algo is otd3 or td3 (got "
+           f"action_mode={cfg.env.action_mode!r}, algo={cfg.algo!r})", L.demo)
     _check("learner.demo_weight", L.demo_weight >= 0, ">= 0", L.demo_weight)
     _check("learner.smooth_weight", L.smooth_weight >= 0 and (L.smooth_weight == 0 or cfg.algo != "dqn"),
            ">= 0, and 0 with algo=dqn (no actor)", L.smooth_weight)
@@ -306,6 +312,20 @@ def _check_form(pairs: list[str], what: str) -> None:
             raise ValueError(f"{what} {o!r} is not of the form key=value")
 
 
+def _writable(base: Any):
+    """`base` as an OmegaConf node that overrides can be merged into (a frozen dataclass gives a read-only one)."""
+    node = OmegaConf.structured(base)
+
+    def unlock(n) -> None:  # Each nested frozen dataclass sets its own flag.
+        OmegaConf.set_readonly(n, False)
+        for k in n:
+            if OmegaConf.is_dict(n._get_node(k)):
+                unlock(n._get_node(k))
+
+    unlock(node)
+    return node
+
+
 def merge_overrides(base: Any, pairs: list[str], what: str = "override") -> Any:
     """`base` (a dataclass instance or class) with Hydra-style `key=value` pairs merged in by OmegaConf.
 
@@ -316,11 +336,29 @@ def merge_overrides(base: Any, pairs: list[str], what: str = "override") -> Any:
     """
     _check_form(pairs, what)
     try:
-        return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(base), OmegaConf.from_dotlist(list(pairs))))
+        return OmegaConf.to_object(OmegaConf.merge(_writable(base), OmegaConf.from_dotlist(list(pairs))))
     except OmegaConfBaseException as e:
         msg = str(e).splitlines()[0]
         key = getattr(e, "full_key", None)
-        raise ValueError(f"bad {what}{f' for {key!r}' if key else ''}: {msg}") from None
+        near = difflib.get_close_matches(key, list(flat_config(base)), n=1, cutoff=0.8) if key else []
+        hint = f"; did you mean {near[0]!r}?" if near and near[0] != key else ""
+        raise ValueError(f"bad {what}{f' for {key!r}' if key else ''}: {msg}{hint}") from None
+
+
+def flat_config(base: Any) -> dict[str, Any]:
+    """Every leaf of a dataclass (instance or class) by dotted key ("learner.batch_size": 1024, ...),
+    tuples as lists (as YAML gives them back)."""
+    out: dict[str, Any] = {}
+
+    def walk(prefix: str, node: dict) -> None:
+        for k, v in node.items():
+            if isinstance(v, dict):
+                walk(f"{prefix}{k}.", v)
+            else:
+                out[f"{prefix}{k}"] = v
+
+    walk("", OmegaConf.to_container(OmegaConf.structured(base)))
+    return out
 
 
 # Named presets beyond the three algorithms: overrides on an algorithm's preset (`preset=<name>` on
@@ -372,7 +410,7 @@ def from_yaml(path: str) -> TrainConfig:
     try:
         loaded = OmegaConf.load(path)
         algo = loaded.get("algo", "otd3")
-        cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(preset(algo)), loaded))
+        cfg = OmegaConf.to_object(OmegaConf.merge(_writable(preset(algo)), loaded))
     except OmegaConfBaseException as e:
         raise ValueError(f"config file {path}: {str(e).splitlines()[0]}") from None
     except OSError as e:

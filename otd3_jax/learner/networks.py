@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from otd3_jax import dwa
 from otd3_jax.env import observation
 
 
@@ -67,6 +68,19 @@ def hint_follower(env, option: str) -> Callable[[jax.Array], jax.Array]:
     if not getattr(getattr(env, "layout", None), "guided", False):
         raise ValueError(f"{option} needs our env with env.path_hint=true")
     return functools.partial(observation.hint_action, layout=env.layout)
+
+
+def demonstrator(name: str, env) -> Callable[[jax.Array], jax.Array] | None:
+    """The actor loss's demonstrator for `learner.demo=name`, obs (..., D) -> (..., A), or None for "none":
+    "hint" the hint follower, "dwa" the DWA local planner (`otd3_jax.dwa`: it steers by the lidar,
+    towards the hint's waypoint when the observation has one, else the goal)."""
+    if name == "none":
+        return None
+    if name == "hint":
+        return hint_follower(env, f"learner.demo={name!r}")
+    if not hasattr(env, "layout"):
+        raise ValueError(f"learner.demo={name!r} needs our env (its observation layout)")
+    return functools.partial(dwa.make_dwa(env), None)
 
 
 # tanh(2) = 0.96: an actor with a logit prior starts at 96 % of the prior's action along each axis.

@@ -1,4 +1,4 @@
-"""Hindsight experience replay (SPEC D7; Algorithm 1 lines 5, 20, 33-39).
+"""Hindsight experience replay (docs/method.md D7; Algorithm 1 lines 5, 20, 33-39).
 
 The paper stores every transition of an episode that missed its goal a second time, with the final
 achieved position as the goal and the reward recomputed. With the per-copy buffer layout this is done

@@ -44,7 +44,7 @@ from otd3_jax.learner import train
 # learning rates, scenario, eval_scenario (it pads the training env's geometry), chunk_steps,
 # buffer_size, ...
 RESUME_OVERRIDES = ("total_steps", "eval_every", "eval_envs", "eval_steps", "checkpoint_every",
-                    "checkpoint_buffer", "progress")
+                    "checkpoint_buffer", "keep_checkpoints", "progress")
 _PLACE_KEYS = ("run_dir", "resume")  # Where a run lives, not what it trains.
 
 
@@ -96,8 +96,10 @@ def _write_marker(run_dir: str, chunk_idx: int, with_buffer: bool, policy: bool)
     os.replace(tmp, os.path.join(root, "latest.json"))  # Atomic: the marker only names complete saves.
 
 
-def save_checkpoint(run_dir: str, chunk_idx: int, ts: train.TrainState, with_buffer: bool, policy: bool = False) -> str:
-    """Save the whole state (buffer optional) and then mark it as the latest good checkpoint."""
+def save_checkpoint(run_dir: str, chunk_idx: int, ts: train.TrainState, with_buffer: bool, policy: bool = False,
+                    keep: int = 0) -> str:
+    """Save the whole state (buffer optional), mark it as the latest good checkpoint, then delete all
+    but the `keep` newest checkpoints up to this one (0: keep all)."""
     path = os.path.join(os.path.abspath(run_dir), "checkpoints", f"{chunk_idx:06d}")
     if os.path.exists(path):
         shutil.rmtree(path)
@@ -107,7 +109,18 @@ def save_checkpoint(run_dir: str, chunk_idx: int, ts: train.TrainState, with_buf
         ck.save(os.path.join(path, "buffer"), _flat(ts.buffer))
     ck.wait_until_finished()
     _write_marker(run_dir, chunk_idx, with_buffer, policy)
+    if keep:
+        _prune_checkpoints(run_dir, chunk_idx, keep)
     return path
+
+
+def _prune_checkpoints(run_dir: str, chunk_idx: int, keep: int) -> None:
+    """Delete checkpoints older than the `keep` newest at or before `chunk_idx` (the marked one is
+    the newest; a later one, left by a run that was stopped and resumed earlier, is overwritten anyway)."""
+    root = os.path.join(run_dir, "checkpoints")
+    done = sorted(int(n) for n in os.listdir(root) if n.isdigit() and int(n) <= chunk_idx)
+    for n in done[:-keep]:
+        shutil.rmtree(os.path.join(root, f"{n:06d}"), ignore_errors=True)
 
 
 def latest_checkpoint(run_dir: str) -> dict | None:
@@ -140,7 +153,9 @@ def restore_checkpoint(run_dir: str, template: train.TrainState) -> tuple[train.
     buf = template.buffer
     if mark["buffer"]:
         buf = _unflat(ck.restore(os.path.join(mark["path"], "buffer"), abstract(template.buffer)), template.buffer)
-    return state.replace(buffer=buf), int(mark["chunk"])
+    # Onto the template's devices and shardings, which the compiled chunk was built for.
+    placed = jax.device_put(state.replace(buffer=buf), jax.tree.map(lambda x: x.sharding, template))
+    return placed, int(mark["chunk"])
 
 
 # RESUMING
@@ -156,24 +171,9 @@ class Resume:
     mark: dict  # Its latest.json, path resolved.
 
 
-def _flat_config(cfg: config.TrainConfig) -> dict[str, Any]:
-    """Dotted key -> value (tuples as lists, as YAML gives them back)."""
-    out: dict[str, Any] = {}
-
-    def walk(prefix: str, d: dict) -> None:
-        for k, v in d.items():
-            if isinstance(v, dict):
-                walk(f"{prefix}{k}.", v)
-            else:
-                out[f"{prefix}{k}"] = list(v) if isinstance(v, tuple) else v
-
-    walk("", dataclasses.asdict(cfg))
-    return out
-
-
 def config_changes(old: config.TrainConfig, new: config.TrainConfig) -> dict[str, tuple[Any, Any]]:
     """The keys (dotted) whose values differ, with (old, new); where a run lives (run_dir, resume) aside."""
-    a, b = _flat_config(old), _flat_config(new)
+    a, b = config.flat_config(old), config.flat_config(new)
     return {k: (a.get(k), b.get(k)) for k in sorted(a.keys() | b.keys())
             if k not in _PLACE_KEYS and (k in a, a.get(k)) != (k in b, b.get(k))}
 
@@ -226,8 +226,7 @@ def resume_config(run_dir: str, overrides: Sequence[str] = ()) -> config.TrainCo
     """
     _checked_marker(run_dir)
     saved = config.from_yaml(os.path.join(run_dir, "config.yaml"))
-    cfg = config.validate(config.merge_overrides(saved, list(overrides)))
-    cfg.resume = run_dir
+    cfg = dataclasses.replace(config.validate(config.merge_overrides(saved, list(overrides))), resume=run_dir)
     plan_resume(cfg)
     return cfg
 
@@ -310,8 +309,7 @@ def _reopen(plan: Resume, log) -> str:
 
 def _start(cfg: config.TrainConfig, log) -> str:
     """Create a new run's directory and write its config.yaml; returns the directory."""
-    run_dir = cfg.run_dir or default_run_dir(cfg)
-    cfg.run_dir = run_dir
+    run_dir = cfg.run_dir
     os.makedirs(run_dir, exist_ok=True)
     resolved = config.to_yaml(cfg)
     log(f"run_dir: {run_dir}\n--- resolved config ---\n{resolved}-----------------------")
@@ -473,7 +471,7 @@ def _train(cfg: config.TrainConfig, run_dir: str, ts: train.TrainState, chunks: 
     """Train `chunks`, logging every one and evaluating and checkpointing on cadence (and at the
     run's last chunk, which also saves the policy). `progress_fn(env_steps, row)` after each
     evaluation, with a copy of that chunk's metrics.jsonl row. `env`: a user's env (see
-    `save_policy`). Returns (state, last evaluation, compile+first chunk seconds)."""
+    `save_policy`). Returns (state, last evaluation)."""
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
@@ -483,7 +481,6 @@ def _train(cfg: config.TrainConfig, run_dir: str, ts: train.TrainState, chunks: 
     bar = tqdm(total=n_chunks * per_chunk, initial=chunks.start * per_chunk, unit="step", unit_scale=True,
                disable=not cfg.progress, dynamic_ncols=True, desc=cfg.algo)
     last_eval: dict = {}
-    compile_s = None
     t_start = time.perf_counter()
     try:
         for i in chunks:
@@ -491,7 +488,6 @@ def _train(cfg: config.TrainConfig, run_dir: str, ts: train.TrainState, chunks: 
             ts, m = chunk(ts)
             m = jax.device_get(m)
             dt = time.perf_counter() - t0
-            compile_s = dt if compile_s is None else compile_s
             row, per_seed = _chunk_row(m, S)
             _stop_if_not_finite(row, ts, i, run_dir, log)
             row.update({"chunk": i, "env_steps": (i + 1) * per_chunk, "stage": int(np.max(jax.device_get(ts.stage))),
@@ -515,13 +511,13 @@ def _train(cfg: config.TrainConfig, run_dir: str, ts: train.TrainState, chunks: 
                             eval=f"{last_eval.get('success_rate', float('nan')):.2f}", stage=row["stage"])
             if last_chunk:  # The policy first: a checkpoint marked `policy` vouches for it (_policy_current).
                 save_policy(run_dir, ts.params, cfg, env)
-                save_checkpoint(run_dir, i, ts, cfg.checkpoint_buffer, policy=True)
+                save_checkpoint(run_dir, i, ts, cfg.checkpoint_buffer, policy=True, keep=cfg.keep_checkpoints)
             elif cfg.checkpoint_every and (i + 1) % cfg.checkpoint_every == 0:
-                save_checkpoint(run_dir, i, ts, cfg.checkpoint_buffer)
+                save_checkpoint(run_dir, i, ts, cfg.checkpoint_buffer, keep=cfg.keep_checkpoints)
     finally:
         bar.close()
         writer.close()
-    return ts, last_eval, compile_s
+    return ts, last_eval
 
 
 def run(cfg: config.TrainConfig, log=print, progress_fn=None, env=None, eval_env=None) -> dict[str, Any]:
@@ -558,19 +554,28 @@ def run(cfg: config.TrainConfig, log=print, progress_fn=None, env=None, eval_env
     enable_compilation_cache()
     train_keys, eval_keys = run_keys(cfg.seed, cfg.num_seeds)
     init, chunk, evaluate = _jitted(cfg, train_keys, log, env, eval_env)
+    if plan is None:
+        cfg = dataclasses.replace(cfg, run_dir=cfg.run_dir or default_run_dir(cfg))
     run_dir = _start(cfg, log) if plan is None else _reopen(plan, log)
     t_start = time.perf_counter()
     ts = init(train_keys)
     if plan is not None:
         ts, _ = restore_checkpoint(run_dir, ts)
     if start_chunk < n_chunks:
-        ts, last_eval, compile_s = _train(cfg, run_dir, ts, range(start_chunk, n_chunks), chunk,
-                                          lambda params: evaluate(params, eval_keys), log, progress_fn, env)
+        # Compiled ahead, so that the progress bar's rate and ETA count training only.
+        log("compiling the training chunk and the evaluation (minutes on a CPU; a rerun of the same "
+            "config reads JAX's cache) ...")
+        t0 = time.perf_counter()
+        chunk, evaluate = chunk.lower(ts).compile(), evaluate.lower(ts.params, eval_keys).compile()
+        compile_s = time.perf_counter() - t0
+        log(f"compiled in {compile_s:.1f}s")
+        ts, last_eval = _train(cfg, run_dir, ts, range(start_chunk, n_chunks), chunk,
+                               lambda params: evaluate(params, eval_keys), log, progress_fn, env)
     else:  # Trained to the end, but stopped before the policy was saved.
         save_policy(run_dir, ts.params, cfg, env)
         _write_marker(run_dir, start_chunk - 1, bool(plan.mark["buffer"]), policy=True)
         last_eval, compile_s = _last_eval(os.path.join(run_dir, "metrics.jsonl")), None
-    timing = f"compile+first chunk: {compile_s:.1f}s, " if compile_s is not None else ""
+    timing = f"compile: {compile_s:.1f}s, " if compile_s is not None else ""
     log(f"{timing}total wall time {time.perf_counter() - t_start:.1f}s")
     log(f"final evaluation on {config.eval_scenario_of(cfg)} (deterministic policy, {cfg.eval_envs} copies x "
         f"{cfg.eval_steps} steps): success_rate={last_eval.get('success_rate', float('nan')):.3f} "

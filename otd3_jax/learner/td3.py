@@ -34,7 +34,7 @@ def make_agent(cfg: TrainConfig, env) -> Agent:
         env, f"learner.action_prior={lc.action_prior!r}")
     mix = lc.prior_mix if lc.action_prior == "hint-mix" else 0.0
     actor, critic = networks.Actor(hidden, act_dim, view, prior, mix), networks.TwinCritic(hidden, view)
-    demo = None if lc.demo == "none" else networks.hint_follower(env, f"learner.demo={lc.demo!r}")
+    demo = networks.demonstrator(lc.demo, env)
     critic_loss, actor_loss = losses.make_td3_losses(actor, critic, lc.discount, lc.policy_noise, lc.noise_clip,
                                                      demo, lc.smooth_weight, lc.demo_filter)
     a_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.actor_lr))
