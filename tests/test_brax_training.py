@@ -52,11 +52,11 @@ def test_step_keeps_the_keys_brax_wrappers_add(env):
     assert np.isfinite(np.asarray(st.info["eval_metrics"].episode_metrics["reward"])).all()
 
     # Our own keys and values are those of the bare env, with or without a wrapper's extra keys.
-    bare = jax.vmap(env.reset)(keys)
+    bare = jax.jit(jax.vmap(env.reset))(keys)  # Jitted: eager vmapped steps take minutes on a CPU.
     extra = bare.replace(info={**bare.info, "steps": np.zeros(n, np.float32)},
                          metrics={**bare.metrics, "reward": bare.reward})
-    step = jax.vmap(env.step)
-    plain, more, fast = step(bare, actions), step(extra, actions), env.step_batch(extra, actions)
+    step = jax.jit(jax.vmap(env.step))
+    plain, more, fast = step(bare, actions), step(extra, actions), jax.jit(env.step_batch)(extra, actions)
     assert set(plain.info) == set(bare.info) and set(plain.metrics) == set(E.METRIC_KEYS)
     for out in (more, fast):
         assert set(out.info) == set(plain.info) | {"steps"} and set(out.metrics) == set(plain.metrics) | {"reward"}

@@ -117,3 +117,31 @@ def test_the_q_filter_imitates_only_where_the_demo_is_rated_higher():
     assert float(L.demo_actor_loss(q, a, demo, 1.0, jnp.array([True, False]))) == pytest.approx(2.0)
     g = jax.grad(lambda x: L.demo_actor_loss(q, x, demo, 1.0, jnp.array([True, False])))(a)
     np.testing.assert_allclose(g, [[-1.0, -1.0], [0.0, 0.0]])
+
+
+def test_a_demonstrator_labelling_the_first_rows_imitates_on_those_only():
+    """demo_rows: demo actions (K, A) for the first K of B rows; the Q part still averages all B rows."""
+    q = jnp.array([-4.0, -2.0, -3.0])
+    a = jnp.array([[0.0, 0.0], [1.0, 0.0], [5.0, 5.0]])
+    demo = jnp.array([[1.0, 0.0], [1.0, 0.0]])  # K = 2: row 2 is not labelled.
+    assert float(L.demo_actor_loss(q, a, demo, 2.0)) == pytest.approx(1.0 + 2.0 * 0.5)
+    g = jax.grad(lambda x: L.demo_actor_loss(q, x, demo, 1.0))(a)
+    np.testing.assert_allclose(g, [[-1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    with pytest.raises(ValueError, match="demo_rows"):
+        parse_overrides(["learner.demo_rows=5000"])
+
+
+def test_the_dwa_demonstrator_is_the_dwa_baseline_on_each_observation():
+    """learner.demo=dwa: the actor loss's demonstrator is `otd3_jax.dwa.make_dwa`'s action; it needs omni actions."""
+    from otd3_jax import dwa
+    from otd3_jax.learner import networks
+    from otd3_jax.learner import train as T
+    from tests.test_learner_train import tiny
+
+    cfg = tiny("learner.demo=dwa", "learner.demo_rows=8")
+    env = T.build_env(cfg, cfg.scenario)
+    obs = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 8)).obs
+    d = networks.demonstrator("dwa", env)
+    np.testing.assert_array_equal(np.asarray(d(obs)), np.asarray(dwa.make_dwa(env)(None, obs)))
+    with pytest.raises(ValueError, match="action_mode='omni'"):
+        parse_overrides(["learner.demo=dwa", "env.action_mode=unicycle"])

@@ -97,6 +97,9 @@ class LearnerConfig:
     # Imitate only where the critic rates the demonstrator's action above the actor's (Nair et al.
     # 2018's Q-filter), so the actor may leave the follower where it has learned better.
     demo_filter: bool = False
+    # Rows of each batch the demonstrator labels (the first ones of a uniform sample; 0 = all), so that a
+    # costly demonstrator (DWA simulates ~100 candidate twists per row) labels fewer.
+    demo_rows: int = 0
     # Not in the paper: CAPS's temporal smoothness term in the actor loss (`losses.temporal_smoothness`),
     # weight on mean ||mu(s) - mu(s')||^2 (0 = off). A TD3 algo.
     smooth_weight: float = 0.0
@@ -298,6 +301,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("learner.smooth_weight", L.smooth_weight >= 0 and (L.smooth_weight == 0 or cfg.algo != "dqn"),
            ">= 0, and 0 with algo=dqn (no actor)", L.smooth_weight)
     _check("learner.demo_decay", 0.0 <= L.demo_decay <= 1.0, "in [0, 1]", L.demo_decay)
+    _check("learner.demo_rows", 0 <= L.demo_rows <= L.batch_size, f"in [0, learner.batch_size={L.batch_size}]",
+           L.demo_rows)
     _check("learner.prior_mix", 0.0 < L.prior_mix < 1.0, "in (0, 1)", L.prior_mix)
     _check("curriculum.first_fraction", 0.0 <= cfg.curriculum.first_fraction <= 1.0, "in [0, 1]",
            cfg.curriculum.first_fraction)

@@ -31,10 +31,12 @@ def demo_actor_loss(q: jax.Array, action: jax.Array, demo_action: jax.Array, wei
     """TD3+BC's actor loss (Fujimoto & Gu 2021) with a demonstrator in place of a dataset's actions:
     -mean Q / mean |Q| + weight * mean ||mu(s) - demo(s)||^2, with q (B,), actions (B, A). Dividing by
     mean |Q| (not differentiated) makes `weight` a share of the loss whatever the scale of returns;
-    weight 0 is TD3's loss, rescaled (the same direction for Adam). `where` (B,) bool, if given, keeps
-    the imitation term only on those rows (the Q-filter, `make_td3_losses`)."""
+    weight 0 is TD3's loss, rescaled (the same direction for Adam). demo_action (K, A) with K <= B
+    labels the first K rows only (the batch is a uniform sample, so its first K rows are one too).
+    `where` (K,) bool, if given, keeps the imitation term only on those rows (the Q-filter,
+    `make_td3_losses`)."""
     lam = 1.0 / (jax.lax.stop_gradient(jnp.mean(jnp.abs(q))) + 1e-6)
-    sq = jnp.sum((action - demo_action) ** 2, -1)
+    sq = jnp.sum((action[: demo_action.shape[0]] - demo_action) ** 2, -1)
     if where is not None:
         sq = jnp.where(where, sq, 0.0)
     return -lam * jnp.mean(q) + weight * jnp.mean(sq)
@@ -71,14 +73,16 @@ def n_step_batch(steps: dict, discount: float) -> dict:
 
 
 def make_td3_losses(actor, critic, discount: float, policy_noise: float, noise_clip: float,
-                    demo: Callable | None = None, smooth_weight: float = 0.0, demo_filter: bool = False):
+                    demo: Callable | None = None, smooth_weight: float = 0.0, demo_filter: bool = False,
+                    demo_rows: int = 0):
     """Returns (critic_loss, actor_loss) closures over the flax modules.
 
     critic_loss(critic_params, target_actor_params, target_critic_params, batch, key) -> (loss, aux);
       a batch with `discount` (B,) (n-step) uses it in place of `discount`.
     actor_loss(actor_params, critic_params, batch, demo_weight) -> (loss, aux): TD3's, or with a
       demonstrator `demo` (obs (B, D) -> actions (B, A)) `demo_actor_loss`, with `demo_filter` only
-      on rows where Q_1(s, demo(s)) > Q_1(s, mu(s)) (Nair et al. 2018's Q-filter); plus smooth_weight *
+      on rows where Q_1(s, demo(s)) > Q_1(s, mu(s)) (Nair et al. 2018's Q-filter), on the first
+      `demo_rows` rows of the batch (0: all; a costly demonstrator labels fewer); plus smooth_weight *
       `temporal_smoothness` when smooth_weight > 0.
     """
 
@@ -98,11 +102,12 @@ def make_td3_losses(actor, critic, discount: float, policy_noise: float, noise_c
         if demo is None:
             loss = -jnp.mean(q1)
         else:
-            d = demo(batch["obs"])
+            labelled = batch["obs"][:demo_rows] if demo_rows else batch["obs"]
+            d = demo(labelled)
             better = None
             if demo_filter:  # Nair et al. 2018's Q-filter: imitate only where the critic rates the demo higher.
-                q_demo, _ = critic.apply(critic_params, batch["obs"], d)
-                better = jax.lax.stop_gradient(q_demo > q1)
+                q_demo, _ = critic.apply(critic_params, labelled, d)
+                better = jax.lax.stop_gradient(q_demo > q1[: d.shape[0]])
             loss = demo_actor_loss(q1, a, d, demo_weight, better)
         if smooth_weight:  # CAPS's temporal term: the action one stored step later.
             a_next = actor.apply(actor_params, batch.get("step_next_obs", batch["next_obs"]))

@@ -36,7 +36,7 @@ def make_agent(cfg: TrainConfig, env) -> Agent:
     actor, critic = networks.Actor(hidden, act_dim, view, prior, mix), networks.TwinCritic(hidden, view)
     demo = networks.demonstrator(lc.demo, env)
     critic_loss, actor_loss = losses.make_td3_losses(actor, critic, lc.discount, lc.policy_noise, lc.noise_clip,
-                                                     demo, lc.smooth_weight, lc.demo_filter)
+                                                     demo, lc.smooth_weight, lc.demo_filter, lc.demo_rows)
     a_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.actor_lr))
     c_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.critic_lr))
 
