@@ -873,7 +873,7 @@ def test_reset_and_step_shapes(env, start, step_fn):
 def test_lidar_history_observes_the_previous_scans():
     """lidar_history=2: the observation carries the two previous pooled scans, newest first; a
     respawn starts a fresh history (its own scan repeated); the goal block stays last."""
-    e = make("train-crowded", lidar_history=2, num_beams=36, obs_bins=12)
+    e = make("train-crowded", share_with=("train-crowded",), lidar_history=2, num_beams=36, obs_bins=12)
     lay = e.layout
     assert lay.lidar_history == slice(23, 47) and lay.goal_block == slice(47, 52) and e.observation_size == 52
     n = 64

@@ -180,6 +180,7 @@ def test_evaluate_command_env_options_are_checked_before_compiling(tmp_path):
         parse([f"run_dir={root}", "policy=hint", "gif=true"])
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
 def test_evaluate_command_dwa(tmp_path, capsys):
     """policy=dwa runs the DWA baseline under a run's env options (here with the path hint)."""
     from experiments import evaluate
@@ -192,6 +193,7 @@ def test_evaluate_command_dwa(tmp_path, capsys):
     assert os.path.exists(tmp_path / "eval-2" / "table.csv")
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
 def test_evaluate_command_hint_follower(tmp_path, capsys):
     """policy=hint runs the scripted hint follower under a run's env options (one unit: its interval is
     over copies, not the run's seeds)."""
@@ -205,6 +207,7 @@ def test_evaluate_command_hint_follower(tmp_path, capsys):
     assert os.path.exists(tmp_path / "eval-2" / "table.csv")
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
 def test_failures_extent_and_stall_report(capsys):
     from experiments import failures
 

@@ -88,7 +88,7 @@ CASES = {  # name -> (policy folder, observations with the hint?)
 }
 
 
-@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("case", [pytest.param(c, marks=() if c == "otd3" else pytest.mark.slow) for c in CASES])
 def test_numpy_and_onnx_equal_the_jax_policy(case, rollout, synthetic_dir, tmp_path):
     folder, hinted = CASES[case]
     run_dir = synthetic_dir if folder is None else os.path.join(PRETRAINED, folder)

@@ -155,6 +155,7 @@ def test_paths_break_at_collisions_and_jumps():
     assert breaks.tolist() == [3, 6] and len(xy) == 8
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
 def test_policy_gifs_on_a_saved_tiny_policy(tmp_path):
     """A saved 2-seed policy (zero weights: no training needed) through the whole GIF path."""
     from otd3_jax.learner import train as T
@@ -174,6 +175,7 @@ def test_policy_gifs_on_a_saved_tiny_policy(tmp_path):
     _png(out[1])
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
 def test_crowd_distributions_box_plots_per_scenario_and_policy(tmp_path):
     """Box plots of per-attempt crowd metrics from protocol records; a metric with no value reads "n/a"."""
     from otd3_jax.evaluate import make_protocol

@@ -163,6 +163,7 @@ def curriculum_runs():
     return runs
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
 def test_curriculum_length_is_a_share_of_training_not_of_copies(curriculum_runs):
     """The first stage lasts curriculum.first_fraction x total_steps env transitions whatever num_envs
     (it was an episode count over all copies: about one episode per copy at 4096 copies)."""
@@ -173,6 +174,7 @@ def test_curriculum_length_is_a_share_of_training_not_of_copies(curriculum_runs)
         assert 640 - late == 240, (n, late)
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
 def test_curriculum_switch_closes_the_open_episodes(curriculum_runs):
     """The switch resets every copy into the second stage's scene, so the buffer's open episodes end
     there (not reached: relabelled like a time-out with a position of the first scene) and the next

@@ -118,6 +118,7 @@ def test_hindsight_final_relabels_goal_reward_and_arrival():
     np.testing.assert_array_equal(np.asarray(out["obs"])[~use], np.asarray(batch["obs"])[~use])
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
 def test_resume_continues_exactly(tmp_path):
     args = ["algo=td3", "learning_starts=160", "checkpoint_every=1", "eval_every=0"]
     full = run(tiny(*args, "total_steps=640", f"run_dir={tmp_path / 'full'}"), log=lambda s: None)
@@ -154,7 +155,8 @@ def test_bad_overrides_fail_before_compiling():
         T.make_trainer(tiny("scenario=nowhere"))
 
 
-@pytest.mark.parametrize("algo", ["otd3", "td3", "dqn"])
+@pytest.mark.parametrize("algo", [pytest.param("otd3", marks=pytest.mark.slow), "td3",
+                                  pytest.param("dqn", marks=pytest.mark.slow)])
 def test_smoke_train_improves_over_untrained_policy(algo, tmp_path):
     """Each preset, a few thousand transitions in an open arena: eval return beats the untrained one."""
     big = os.path.join(os.path.dirname(OPEN), "open10.yaml")  # Room to learn goal-seeking before walls.
@@ -205,6 +207,7 @@ class PointEnv:
                              reward=-jnp.linalg.norm(pos), done=f, info={"truncation": f, "last_obs": pos})
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
 def test_trains_any_brax_env():
     env = PointEnv()
     cfg = tiny("algo=td3", "num_envs=16", "total_steps=4800", "learning_starts=320", "learner.batch_size=64",
@@ -239,6 +242,7 @@ def test_egocentric_networks_see_the_robot_frame_view():
         T.make_trainer(tiny("algo=td3", "learner.egocentric=true"), env=PointEnv(), eval_env=PointEnv())
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
 def test_action_prior_starts_as_the_hint_follower_and_learns_a_correction():
     """learner.action_prior=hint: mu = tanh(MLP + 2 * hint follower); with the MLP's last layer at zero
     the actor is exactly tanh(2 * follower), and the follower's action turns with the hint's bearing.
@@ -278,6 +282,7 @@ def test_action_prior_starts_as_the_hint_follower_and_learns_a_correction():
                        eval_env=PointEnv())
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
 def test_four_simulated_devices_train(tmp_path):
     code = textwrap.dedent(f"""
         import os

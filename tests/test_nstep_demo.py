@@ -85,6 +85,7 @@ def test_bad_n_step_and_demo_values_are_refused_before_compiling():
             parse_overrides(bad)
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
 def test_a_demo_trained_actor_moves_towards_the_hint_follower():
     """learner.demo=hint with n-step targets trains end to end; the actor's distance to the follower's
     action (where the untrained actor outputs ~0: distance ~1) shrinks."""

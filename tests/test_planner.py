@@ -277,6 +277,7 @@ def test_bad_path_options(kw):
         make("eval-1", path_hint=True, **kw)
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
 def test_hint_following_policy_reaches_the_goals_of_eval_1(env_mid):
     """A policy that only drives at the hint's bearing (full speed, no rotation; no pedestrians) reaches
     eval-1's goals with path_clearance = 0.4: the route and its free lines keep the robot clear of the

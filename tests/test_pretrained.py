@@ -13,10 +13,13 @@ from otd3_jax.learner.run import load_policy
 ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrained")
 
 
-@pytest.mark.parametrize("folder,algo", [("otd3", "otd3"), ("td3", "td3"), ("dqn", "dqn"), ("otd3-evade", "otd3"),
-                                         ("otd3-path", "otd3"), ("otd3-path-near22", "otd3"),
-                                         ("otd3-path-mid", "otd3"), ("otd3-path-mix", "otd3"),
-                                         ("otd3-path-ahead", "otd3")])
+FOLDERS = [("otd3", "otd3"), ("td3", "td3"), ("dqn", "dqn"), ("otd3-evade", "otd3"), ("otd3-path", "otd3"),
+           ("otd3-path-near22", "otd3"), ("otd3-path-mid", "otd3"), ("otd3-path-mix", "otd3"), ("otd3-path-ahead", "otd3")]
+DEFAULT = ("otd3", "dqn", "otd3-path-ahead")  # The rest under -m slow (the default suite's budget).
+
+
+@pytest.mark.parametrize("folder,algo", [pytest.param(f, a, marks=() if f in DEFAULT else pytest.mark.slow)
+                                         for f, a in FOLDERS])
 def test_pretrained_policy_loads_and_acts(folder, algo):
     params, cfg, policy = load_policy(os.path.join(ROOT, folder))
     assert cfg.algo == algo and cfg.num_seeds == 3
@@ -29,7 +32,7 @@ def test_pretrained_policy_loads_and_acts(folder, algo):
     assert leaves and all(x.shape[0] == 3 for x in leaves)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
     env = E.make("eval-2", **env_kwargs(cfg))
-    st = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 8))
+    st = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 8))
     acts = [np.asarray(policy(jax.tree.map(lambda x: x[s], params), st.obs)) for s in range(3)]
     for a in acts:
         assert a.shape == (8, env.action_size) and np.all(np.abs(a) <= 1.0 + 1e-6)
@@ -48,5 +51,5 @@ def test_pretrained_otd3_plus_is_its_preset():
     from otd3_jax.learner.run import config_changes, policy_config
 
     saved = policy_config(os.path.join(ROOT, "otd3-plus"))
-    preset = parse_overrides(["preset=otd3-plus", "num_seeds=3", "progress=false"])
+    preset = parse_overrides(["preset=otd3-plus", "num_seeds=3"])
     assert config_changes(saved, preset) == {}

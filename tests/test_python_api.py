@@ -38,6 +38,7 @@ def test_progress_fn_gets_every_evaluation_row(tmp_path):
         assert {"eval/success_rate", "eval/avg_reward", "training/critic_loss"} <= set(m)
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
 def test_make_train_trains_any_brax_env():
     """The jittable entry point on a 2-D point env (not navigation): the return beats the untrained one."""
     env = PointEnv()

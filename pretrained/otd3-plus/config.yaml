@@ -4,7 +4,7 @@ eval_scenario: procgen-dev
 seed: 0
 num_seeds: 3
 num_envs: 256
-total_steps: 1280000
+total_steps: 1024000
 buffer_size: 262144
 learning_starts: 10000
 chunk_steps: 50
@@ -13,9 +13,10 @@ eval_envs: 64
 eval_steps: 240
 checkpoint_every: 10
 checkpoint_buffer: false
-run_dir: runs/otd3-plus
+keep_checkpoints: 3
+run_dir: runs/plus3
 resume: ''
-progress: false
+progress: true
 env:
   num_beams: 360
   obs_bins: 40
@@ -55,10 +56,11 @@ learner:
   action_prior: none
   prior_mix: 0.35
   n_step: 5
-  demo: hint
+  demo: dwa
   demo_weight: 0.5
   demo_decay: 0.0
   demo_filter: false
+  demo_rows: 256
   smooth_weight: 0.0
   override_reward: -2500.0
   dqn_lr: 0.0003
