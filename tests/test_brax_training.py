@@ -31,6 +31,7 @@ def test_install_adds_device_put_replicated_only_where_missing():
         brax_compat.device_put_replicated(x, [])
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): three env-step compiles, ~3 min cold on 2 cores.
 def test_step_keeps_the_keys_brax_wrappers_add(env):
     """brax's EvalWrapper(wrap(...)) stack: its keys survive our step; ours keep their values."""
     from brax.envs.wrappers import training as W
