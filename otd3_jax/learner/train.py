@@ -460,14 +460,13 @@ def summarize(m: dict) -> dict:
 
 
 def replace_config(cfg: TrainConfig, **kw) -> TrainConfig:
-    """dataclasses.replace for nested keys written as 'learner.batch_size'."""
-    cfg = dataclasses.replace(cfg)
+    """dataclasses.replace for nested keys written as 'learner.batch_size' (the configs are frozen)."""
+
+    def put(obj, parts: list[str], v):
+        if len(parts) == 1:
+            return dataclasses.replace(obj, **{parts[0]: v})
+        return dataclasses.replace(obj, **{parts[0]: put(getattr(obj, parts[0]), parts[1:], v)})
+
     for k, v in kw.items():
-        parts = k.split(".")
-        obj = cfg
-        for p in parts[:-1]:
-            sub = dataclasses.replace(getattr(obj, p))
-            setattr(obj, p, sub)
-            obj = sub
-        setattr(obj, parts[-1], v)
+        cfg = put(cfg, k.split("."), v)
     return validate(cfg)
