@@ -51,14 +51,14 @@ def test_golden_rollout(policy_name, scenario):
     got = rollout(policy_name, scenario)
     assert got["outcome"] == want["outcome"], "per-target outcomes changed (see the module docstring)"
     # Float rounding differs between CPU families (XLA vectorises for each: the file was written on a
-    # Xeon, and an AMD EPYC takes 19 instead of 47 actions for one procgen-dev target to the same
-    # outcome). So: at most one target per copy may take another number of actions, and every target
-    # before it is the same to the action and within 2 mm of path.
+    # Xeon; on an AMD EPYC one procgen-dev target of otd3-path-ahead takes 19 actions instead of 47 to
+    # the same outcome, and that copy's later targets start elsewhere). So: outcomes equal everywhere;
+    # each copy's actions equal, and paths within 2 mm, up to its first differing target, which may
+    # come no earlier than half-way.
     diff = np.asarray(got["actions"]) != np.asarray(want["actions"])
-    assert diff.sum(axis=1).max() <= 1, f"actions per target changed: {got['actions']} != {want['actions']}"
     before = np.cumsum(diff, axis=1) == 0
+    assert before.sum(axis=1).min() >= TARGETS // 2, f"actions per target changed: {got['actions']} != {want['actions']}"
     np.testing.assert_allclose(np.asarray(got["path_mm"])[before], np.asarray(want["path_mm"])[before], atol=2)
-
 
 if __name__ == "__main__":
     if sys.argv[1:] != ["--write"]:
