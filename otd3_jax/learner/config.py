@@ -284,7 +284,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("her.strategy", not (cfg.env.path_hint and cfg.her.strategy != "none"),
            "'none' with env.path_hint=true (the hint depends on the goal; a relabelled goal has none)", cfg.her.strategy)
     # The hint follower's action (the prior, the demonstrator) needs the hint, omni actions and an actor.
-    hint_follower = cfg.env.path_hint and cfg.env.action_mode == "omni" and cfg.algo != "dqn"
+    omni_actor = cfg.env.action_mode == "omni" and cfg.algo != "dqn"  # What DWA's candidate twists need.
+    hint_follower = cfg.env.path_hint and omni_actor
     needs_follower = (f"'none' unless env.path_hint=true, env.action_mode='omni' and algo is otd3 or td3 (got "
                       f"path_hint={cfg.env.path_hint}, action_mode={cfg.env.action_mode!r}, algo={cfg.algo!r})")
     _check("learner.action_prior", L.action_prior in ACTION_PRIORS, f"one of {ACTION_PRIORS}", L.action_prior)
@@ -294,7 +295,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
            f"1 with her.strategy={cfg.her.strategy!r} (a relabelled goal changes every reward of the run)", L.n_step)
     _check("learner.demo", L.demo in DEMOS, f"one of {DEMOS}", L.demo)
     _check("learner.demo", L.demo != "hint" or hint_follower, needs_follower, L.demo)
-    _check("learner.demo", L.demo != "dwa" or (cfg.env.action_mode == "omni" and cfg.algo != "dqn"),
+    _check("learner.demo", L.demo != "dwa" or omni_actor,
            f"'none' or 'hint' unless env.action_mode='omni' and algo is otd3 or td3 (got "
            f"action_mode={cfg.env.action_mode!r}, algo={cfg.algo!r})", L.demo)
     _check("learner.demo_weight", L.demo_weight >= 0, ">= 0", L.demo_weight)
