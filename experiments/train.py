@@ -9,8 +9,8 @@
     python -m experiments.train resume=runs/mine total_steps=2000000   # ... for longer
 
 Resume continues a run in its own directory from its latest checkpoint, with the run's saved
-config.yaml as the base: only total_steps, eval_every, eval_envs, eval_steps, checkpoint_every,
-checkpoint_buffer, keep_checkpoints and progress may be given with it (`RESUME_OVERRIDES` in
+config.yaml as the base: only total_steps, eval_every, eval_envs, eval_targets, eval_steps,
+checkpoint_every, checkpoint_buffer, keep_checkpoints and progress may be given with it (`RESUME_OVERRIDES` in
 otd3_jax/learner/run.py says why); any other key is an error before anything compiles. A resume is
 bitwise the uninterrupted run when its checkpoints hold the replay buffer (checkpoint_buffer=true);
 otherwise the buffer refills from the restored policy (a warning says so).
@@ -21,14 +21,14 @@ a rerun quick), then a progress bar over env transitions whose rate and ETA coun
   sps      env transitions per second over all copies (and seeds), last chunk
   success  share of the episodes that ended in the last chunk that reached their goal (training
            policy, exploration noise on, training scenarios)
-  eval     success rate of the last evaluation (deterministic policy on eval_scenario, eval_envs
-           copies x eval_steps steps; episodes still running at the end are not counted)
+  eval     success rate of the last evaluation: the benchmark's protocol (deterministic policy on
+           eval_scenario, eval_envs copies x eval_targets consecutive targets, every attempt counted)
   stage    curriculum stage (0: first scenario, 1: the training scenario)
 The run directory holds metrics.jsonl (a row per chunk), tb/ (TensorBoard), the newest
 keep_checkpoints checkpoints and, at the end, policy/ (what evaluate, benchmark and export read).
 
 Top-level keys: preset algo scenario eval_scenario seed num_seeds num_envs total_steps buffer_size
-learning_starts chunk_steps eval_every eval_envs eval_steps checkpoint_every checkpoint_buffer
+learning_starts chunk_steps eval_every eval_envs eval_targets eval_steps checkpoint_every checkpoint_buffer
 keep_checkpoints run_dir resume progress; nested groups: env.* learner.* her.* curriculum.* (see
 otd3_jax/learner/config.py for every key with its meaning). An unknown key or a bad value is an
 error before anything compiles (with the nearest key: "did you mean 'learner.batch_size'?").

@@ -138,6 +138,19 @@ def make_protocol(env, policy: Callable, targets: int = 100, copies: int = 16,
                   max_steps: int | None = None) -> Callable:
     """The jitted protocol `(params, key, scenario) -> Attempts` for one of our envs.
 
+    See `protocol_rollout` for the arguments; this keeps only its Attempts.
+    """
+    rollout = protocol_rollout(env, policy, targets, copies, max_steps)
+    return jax.jit(lambda params, key, scenario: rollout(params, key, scenario)[0])
+
+
+def protocol_rollout(env, policy: Callable, targets: int = 100, copies: int = 16,
+                     max_steps: int | None = None) -> Callable:
+    """The protocol as a traceable `(params, key, scenario) -> (Attempts, reward sum, steps)`.
+
+    The reward sum () is over every copy's steps, `steps` () the loop's steps (the in-training
+    evaluation reports the mean reward per copy-step beside the rates).
+
     Args:
       env: an `otd3_jax.env.NavEnv`; `scenario` is a `ScenarioData` that fits its capacities, shared
         by every copy, or per copy (leading axis `copies`, `env.scenario_batch`).
@@ -161,7 +174,7 @@ def make_protocol(env, policy: Callable, targets: int = 100, copies: int = 16,
         hot = (jnp.arange(targets)[None, :] == idx[:, None]) & ended[:, None]  # (copies, targets)
         return Attempts(*(jnp.where(hot, v[:, None].astype(r.dtype), r) for r, v in zip(rec, values)))
 
-    def protocol(params, key: jax.Array, scenario) -> Attempts:
+    def protocol(params, key: jax.Array, scenario) -> tuple[Attempts, jax.Array, jax.Array]:
         keys = jax.random.split(key, copies)
         if scenario.num_peds.ndim:  # Per-copy data (copies, ...), e.g. env.scenario_batch of a layout list.
             st = jax.vmap(env.reset_with)(keys, scenario)
@@ -171,13 +184,14 @@ def make_protocol(env, policy: Callable, targets: int = 100, copies: int = 16,
         acc = jnp.zeros((copies, 10), jnp.float32).at[:, 9].set(jnp.inf)
         rec = Attempts(zi - 1, zi, zf, zf, zf, zf, zf, zi, zi, zf + jnp.inf, zi, zf)
         prev_dir = jnp.zeros((copies, 2), jnp.float32)
-        carry = (st, acc, prev_dir, rec, jnp.zeros(copies, jnp.int32), jnp.zeros((), jnp.int32))
+        carry = (st, acc, prev_dir, rec, jnp.zeros(copies, jnp.int32), jnp.zeros((), jnp.int32),
+                 jnp.zeros((), jnp.float32))
 
         def cond(c):
             return jnp.any(c[4] < targets) & (c[5] < budget)
 
         def body(c):
-            st, acc, prev_dir, rec, idx, n = c
+            st, acc, prev_dir, rec, idx, n, reward = c
             nst = env.step_batch(st, policy(params, st.obs))
             step_len, dv, dw, wheel = _motion(st.obs, nst.info["last_obs"], p)
             # MEASURE (after the step; nothing here feeds back into the rollout)
@@ -193,11 +207,26 @@ def make_protocol(env, policy: Callable, targets: int = 100, copies: int = 16,
             done = (nst.done > 0)[:, None]
             acc = jnp.where(done, jnp.zeros_like(acc).at[:, 9].set(jnp.inf), acc)
             prev_dir = jnp.where(done, 0.0, prev_dir)
-            return nst, acc, prev_dir, rec, idx + ended, n + 1
+            return nst, acc, prev_dir, rec, idx + ended, n + 1, reward + jnp.sum(nst.reward)
 
-        return jax.lax.while_loop(cond, body, carry)[3]
+        out = jax.lax.while_loop(cond, body, carry)
+        return out[3], out[6], out[5]
 
-    return jax.jit(protocol)
+    return protocol
+
+
+def attempt_rates(attempts: Attempts) -> dict[str, jax.Array]:
+    """Outcome rates () over all attempts, traceable (the in-training evaluation's).
+
+    An attempt the step budget cut short (outcome -1) counts as a time-out, so a short budget
+    understates success rather than overstating it; with the protocol's default budget every
+    attempt ends and these are `unit_metrics`' rates pooled over copies.
+    """
+    o = attempts.outcome
+    n = o.size
+    rates = {f"{name}_rate": jnp.sum(o == i) / n for i, name in enumerate(OUTCOMES)}
+    rates["timeout_rate"] = rates["timeout_rate"] + jnp.sum(o < 0) / n
+    return rates
 
 
 def check_hint_follower(path_hint: bool, action_mode: str) -> None:

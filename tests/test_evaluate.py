@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from otd3_jax import env as E
-from otd3_jax.evaluate import (METRICS, Attempts, follow_goals, goal_sequence, make_protocol, summarize,
+from otd3_jax.evaluate import (METRICS, Attempts, attempt_rates, follow_goals, goal_sequence, make_protocol, summarize,
                                t_interval, write_tables)
 
 EMPTY = E.ScenarioSpec("empty", arena=(8.0, 8.0))  # Walls only.
@@ -219,3 +219,19 @@ def test_failures_extent_and_stall_report(capsys):
     assert failures.main([f"run_dir={run}", "scenario=eval-1", "copies=2", "steps=3"]) == 0
     out = capsys.readouterr().out
     assert "time-outs 0: stalled" in out and "start room -> goal room" in out
+
+
+def test_attempt_rates_pool_attempts_and_count_cut_ones_as_timeouts():
+    """The in-training evaluation's rates: over all (copies, targets) attempts; -1 (budget ran out) is a
+    time-out, so a short budget cannot raise the success rate above the finished attempts' share."""
+    o = np.array([[0, 0, 1, -1], [0, 2, 3, 0]], np.int32)  # 4 successes, 1 static, 1 ped, 1 time-out, 1 cut.
+    z = np.zeros(o.shape, np.float32)
+    r = jax.device_get(attempt_rates(Attempts(o, o * 0, z, z, z, z, z)))
+    assert r["success_rate"] == pytest.approx(4 / 8) and r["timeout_rate"] == pytest.approx(2 / 8)
+    assert r["static_collision_rate"] == pytest.approx(1 / 8) and r["ped_collision_rate"] == pytest.approx(1 / 8)
+    # With every attempt finished they are the tables' rates (summarize pools copies as one unit each).
+    done = np.where(o < 0, 3, o)
+    s = summarize(Attempts(done, done * 0, z + 1, z + 1, z, z, z), dt=0.25)
+    r = jax.device_get(attempt_rates(Attempts(done, done * 0, z, z, z, z, z)))
+    assert r["success_rate"] == pytest.approx(s["success_rate"][0])
+    assert r["timeout_rate"] == pytest.approx(s["timeout_rate"][0])

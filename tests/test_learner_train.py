@@ -172,8 +172,12 @@ def test_smoke_train_improves_over_untrained_policy(algo, tmp_path):
     chunk = jax.jit(tr.chunk, donate_argnums=0)
     for _ in range(T.num_chunks(cfg)):
         ts, _ = chunk(ts)
-    after = float(ev(ts.params, jax.random.PRNGKey(1))["avg_reward"])
+    out = jax.device_get(ev(ts.params, jax.random.PRNGKey(1)))
+    after = float(out["avg_reward"])
     assert after > before + 1.0, (before, after)
+    # The protocol's count: every copy's eval_targets attempts, each ending one way (a cut one a time-out).
+    assert out["episodes"] == cfg.eval_envs * cfg.eval_targets, out
+    assert abs(out["success_rate"] + out["collision_rate"] + out["timeout_rate"] - 1.0) < 1e-6, out
 
 
 class PointEnv:

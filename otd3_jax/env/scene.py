@@ -6,6 +6,7 @@ from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
+import jax.extend.core  # noqa: F401  (jax.extend.core.jaxpr_as_fun)
 import numpy as np
 
 from otd3_jax.env.types import Pedestrians, Scene
@@ -103,8 +104,13 @@ def materialize(fn, probe: jax.Array):
     `probe > inf` is false for every value, NaN included, but only at run time.
     """
     first = jnp.ravel(probe)[0] if jnp.size(probe) else jnp.float32(0.0)
-    init = jax.tree.map(jnp.zeros_like, jax.eval_shape(fn))
-    return jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros((), bool), fn()),
+    # fn is traced once, into a jaxpr that gives both the loop's initial shapes and its body: tracing
+    # it for the shapes and again for the body doubled the cost at every level of nested fences
+    # (an env step traced in ~30 s instead of a few).
+    closed, shapes = jax.make_jaxpr(fn, return_shape=True)()
+    init = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    tree, run = jax.tree.structure(shapes), jax.extend.core.jaxpr_as_fun(closed)
+    return jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros((), bool), jax.tree.unflatten(tree, run())),
                               (~(first > jnp.inf), init))[1]
 
 

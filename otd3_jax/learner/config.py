@@ -169,8 +169,11 @@ class TrainConfig:
     learning_starts: int = 10_000  # Transitions of uniform-random actions before learning.
     chunk_steps: int = 50  # Vectorised env steps per compiled chunk (progress, logs, checkpoints).
     eval_every: int = 4  # Chunks between evaluations (0 = only at the end).
-    eval_envs: int = 64
-    eval_steps: int = 240  # Steps of each evaluation rollout.
+    eval_envs: int = 64  # Copies of the in-training evaluation (the protocol's, docs/method.md §4).
+    eval_targets: int = 2  # Consecutive targets per copy.
+    # Step budget (0: eval_targets x the episode length, so every attempt ends; an attempt cut short
+    # counts as a time-out). A brax Env of your own runs eval_steps steps and needs it >= 1.
+    eval_steps: int = 0
     checkpoint_every: int = 4  # Chunks between checkpoints (0 = only at the end).
     # Include the replay buffer in checkpoints: a resume is then bitwise the uninterrupted run; without
     # it a resume refills the buffer (warned). Off by default: the buffer is most of a checkpoint's size.
@@ -254,7 +257,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("chunk_steps", cfg.chunk_steps >= 1, ">= 1", cfg.chunk_steps)
     _check("eval_every", cfg.eval_every >= 0, ">= 0", cfg.eval_every)
     _check("eval_envs", cfg.eval_envs >= 1, ">= 1", cfg.eval_envs)
-    _check("eval_steps", cfg.eval_steps >= 1, ">= 1", cfg.eval_steps)
+    _check("eval_targets", cfg.eval_targets >= 1, ">= 1", cfg.eval_targets)
+    _check("eval_steps", cfg.eval_steps >= 0, ">= 0", cfg.eval_steps)
     _check("checkpoint_every", cfg.checkpoint_every >= 0, ">= 0", cfg.checkpoint_every)
     _check("keep_checkpoints", cfg.keep_checkpoints >= 0, ">= 0 (0 keeps all)", cfg.keep_checkpoints)
     L = cfg.learner

@@ -37,14 +37,14 @@ from otd3_jax.learner import train
 
 # The keys a resume may change. They set how long the run goes on, how often it is evaluated and
 # checkpointed, and what it prints, not what a training step does or the shapes of the TrainState:
-# eval_envs and eval_steps change only the evaluation program, checkpoint_buffer only what later
-# checkpoints hold, total_steps the number of chunks (and, with a curriculum whose first stage is a
-# share of total_steps, where that stage ends for a run still in it). Every other key would train a
-# different run from the restored state, or could not restore it at all: num_envs, algo, seed,
+# eval_envs, eval_targets and eval_steps change only the evaluation program, checkpoint_buffer only
+# what later checkpoints hold, total_steps the number of chunks (and, with a curriculum whose first
+# stage is a share of total_steps, where that stage ends for a run still in it). Every other key would
+# train a different run from the restored state, or could not restore it at all: num_envs, algo, seed,
 # learning rates, scenario, eval_scenario (it pads the training env's geometry), chunk_steps,
 # buffer_size, ...
-RESUME_OVERRIDES = ("total_steps", "eval_every", "eval_envs", "eval_steps", "checkpoint_every",
-                    "checkpoint_buffer", "keep_checkpoints", "progress")
+RESUME_OVERRIDES = ("total_steps", "eval_every", "eval_envs", "eval_targets", "eval_steps",
+                    "checkpoint_every", "checkpoint_buffer", "keep_checkpoints", "progress")
 _PLACE_KEYS = ("run_dir", "resume")  # Where a run lives, not what it trains.
 
 
@@ -578,7 +578,7 @@ def run(cfg: config.TrainConfig, log=print, progress_fn=None, env=None, eval_env
     timing = f"compile: {compile_s:.1f}s, " if compile_s is not None else ""
     log(f"{timing}total wall time {time.perf_counter() - t_start:.1f}s")
     log(f"final evaluation on {config.eval_scenario_of(cfg)} (deterministic policy, {cfg.eval_envs} copies x "
-        f"{cfg.eval_steps} steps): success_rate={last_eval.get('success_rate', float('nan')):.3f} "
+        f"{cfg.eval_targets} targets): success_rate={last_eval.get('success_rate', float('nan')):.3f} "
         f"collision_rate={last_eval.get('collision_rate', float('nan')):.3f} "
         f"timeout_rate={last_eval.get('timeout_rate', float('nan')):.3f} goals={last_eval.get('goals', 0):.0f}")
     log(f"policy saved to {os.path.abspath(os.path.join(run_dir, 'policy'))}")

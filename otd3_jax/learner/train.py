@@ -29,6 +29,7 @@ import jax.numpy as jnp
 from flax import struct
 
 import otd3_jax.env
+from otd3_jax import evaluate as protocol
 from otd3_jax.learner import buffer, dqn, td3
 from otd3_jax.learner.config import TrainConfig, env_kwargs, eval_scenario_of, scenario_names, validate
 from otd3_jax.learner.dqn import epsilon  # noqa: F401  (public here too: train.epsilon)
@@ -324,9 +325,33 @@ def make_chunk(cfg: TrainConfig, env, agent: Agent, stages: tuple, fns: GoalFns 
 
 
 def make_evaluate(cfg: TrainConfig, eval_env, own_eval: bool, policy: Callable) -> Callable[[Any, jax.Array], dict]:
-    """evaluate(params, key) -> rates: the deterministic policy, `eval_envs` copies, `eval_steps` steps
-    on the eval scenario (copy i in layout i mod count with our env; one layout for a preset)."""
-    eval_layouts = eval_env.scenario_batch(scenario_names(eval_scenario_of(cfg)), cfg.eval_envs) if own_eval else None
+    """evaluate(params, key) -> {name: ()}: the deterministic policy on the eval scenario.
+
+    With our env it is the evaluation protocol itself (`otd3_jax.evaluate.protocol_rollout`):
+    `eval_envs` copies, `eval_targets` consecutive targets each (copy i in layout i mod count with our
+    scenarios), so the training curve's success rate is the tables' (`attempt_rates`). Any other
+    brax `Env` has no goals to count: `eval_steps` steps of `eval_envs` copies, its reward and
+    whatever of our metric keys it reports, per ended episode.
+    """
+    if isinstance(eval_env, otd3_jax.env.NavEnv):
+        scenario = (eval_env.scenario_batch(scenario_names(eval_scenario_of(cfg)), cfg.eval_envs) if own_eval
+                    else eval_env.scenario)
+        rollout = protocol.protocol_rollout(eval_env, policy, targets=cfg.eval_targets, copies=cfg.eval_envs,
+                                            max_steps=cfg.eval_steps or None)
+
+        def evaluate(params, key) -> dict:
+            attempts, reward, steps = rollout(params, key, scenario)
+            rates = protocol.attempt_rates(attempts)
+            return dict(success_rate=rates["success_rate"],
+                        collision_rate=rates["static_collision_rate"] + rates["ped_collision_rate"],
+                        timeout_rate=rates["timeout_rate"], goals=jnp.sum(attempts.outcome == 0).astype(jnp.float32),
+                        episodes=jnp.asarray(attempts.outcome.size, jnp.float32),
+                        avg_reward=reward / (steps * cfg.eval_envs))
+
+        return evaluate
+    if not cfg.eval_steps:
+        raise ValueError("eval_steps=0 (until every attempt ends) needs our env; give a brax Env of your own "
+                         "eval_steps >= 1")
     metric_keys = ("goals", "static_collisions", "ped_collisions", "timeouts")
 
     def body(params, st, _):
@@ -334,12 +359,8 @@ def make_evaluate(cfg: TrainConfig, eval_env, own_eval: bool, policy: Callable) 
         m = {k: jnp.sum(st.metrics.get(k, jnp.zeros_like(st.reward))) for k in metric_keys}
         return st, {**m, "episodes": jnp.sum(st.done), "reward": jnp.mean(st.reward)}
 
-    def evaluate(params, key) -> dict:
-        keys = jax.random.split(key, cfg.eval_envs)
-        if eval_layouts is None:
-            st = jax.vmap(eval_env.reset)(keys)
-        else:
-            st = jax.vmap(eval_env.reset_with)(keys, eval_layouts)
+    def evaluate_foreign(params, key) -> dict:
+        st = jax.vmap(eval_env.reset)(jax.random.split(key, cfg.eval_envs))
         _, m = jax.lax.scan(functools.partial(body, params), st, None, length=cfg.eval_steps)
         m = {k: jnp.sum(v) for k, v in m.items()}
         ended = jnp.maximum(m["episodes"], 1.0)
@@ -348,7 +369,7 @@ def make_evaluate(cfg: TrainConfig, eval_env, own_eval: bool, policy: Callable) 
                     timeout_rate=m["timeouts"] / ended, goals=m["goals"], episodes=m["episodes"],
                     avg_reward=m["reward"] / cfg.eval_steps)
 
-    return evaluate
+    return evaluate_foreign
 
 
 # Named random streams drawn from one key with `jax.random.fold_in(key, tag)`. Why not positions in a
