@@ -56,6 +56,7 @@ def test_an_obstacle_in_the_way_is_not_driven_into():
         assert d.min() >= p.robot_radius + dwa.margin - 1e-5
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): a batched env of its own; -m slow runs it.
 def test_batched_jitted_actions_are_in_the_action_box():
     env = E.make("eval-2", share_with=(), num_beams=36, obs_bins=12)
     st = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 5))
@@ -73,6 +74,7 @@ def test_reaches_every_goal_in_an_empty_arena():
     assert np.all(a.outcome == 0), a.outcome
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an env of its own; -m slow runs it.
 def test_reaches_goals_on_eval_2():
     """Full lidar (360 beams, 40 sectors), no safety filter, no path hint: DWA alone among 4 pedestrians."""
     env = E.make("eval-2", share_with=("eval-2",))

@@ -226,6 +226,7 @@ def test_time_limit_truncates_and_keeps_pose(env, step_fn, start):
     np.testing.assert_allclose(decode_goal(s2.info["last_obs"], env), s0.pipeline_state.goal, atol=1e-5)
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): the variant env's program; -m slow runs it.
 def test_max_episode_steps_3(env_b, step_b, start):
     """States from the default env's reset fit this variant: same shapes, and reset does not depend on it."""
     assert env_b.params.episode_steps == 3
@@ -468,6 +469,7 @@ def test_copies_are_independent_under_vmap(env, step_fn, start):
     assert trees_bitwise_equal(permute(s1), s2)
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): a second env program (golden rollouts cover step_batch); -m slow runs it.
 def test_step_batch_equals_vmapped_step(env, step_fn, start):
     """The compacted auto-reset gives what vmap(step) gives, step by step, with several passes per step."""
     step_batch = jax.jit(lambda s, a: env.step_batch(s, a, chunk=3))
@@ -494,6 +496,7 @@ def rollout_b(env_b, step_b, start):
     return roll
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): the variant env's program; -m slow runs it.
 def test_safety_filter_prevents_static_collisions(env_b, rollout_b):
     r = rollout_b
     assert r["static_collisions"].sum() == 0
@@ -513,6 +516,7 @@ def test_safety_filter_prevents_static_collisions(env_b, rollout_b):
     np.testing.assert_allclose(speed, 1.0, atol=1e-4)
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): the variant env's program; -m slow runs it.
 def test_safety_filter_straight_at_a_wall(env_b, step_b, start):
     ys = jnp.linspace(1.0, 7.0, N)
     s = hand_state(start, pose=jnp.stack([jnp.full(N, 1.2), ys, jnp.full(N, np.pi)], -1),
@@ -677,6 +681,7 @@ def test_evade_filter_matches_a_numpy_reference(start):
     assert {(1, "clear"), (1, "candidate"), (4, "clear"), (4, "candidate"), (4, "own twist best")} <= cases, cases
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): the variant env's program; -m slow runs it.
 def test_social_force_keeps_pedestrians_in_bounds(env_b, rollout_b):
     r, p = rollout_b, env_b.params
     assert p.ped_model == "social_force"
@@ -690,6 +695,7 @@ def test_social_force_keeps_pedestrians_in_bounds(env_b, rollout_b):
     assert np.mean(moved > 0.01) > 0.5
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): the variant env's program; -m slow runs it.
 def test_social_force_differs_from_random_walk(env, env_b, step_fn, step_b, start):
     """Two pedestrians 0.4 m apart repel under social force; under random walk they ignore each other."""
     es = start.pipeline_state
@@ -870,6 +876,7 @@ def test_reset_and_step_shapes(env, start, step_fn):
     assert jax.tree.map(lambda x: (x.shape, x.dtype), s1) == jax.tree.map(lambda x: (x.shape, x.dtype), start)
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an env of its own; -m slow runs it.
 def test_lidar_history_observes_the_previous_scans():
     """lidar_history=2: the observation carries the two previous pooled scans, newest first; a
     respawn starts a fresh history (its own scan repeated); the goal block stays last."""

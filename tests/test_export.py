@@ -153,6 +153,7 @@ sys.exit(otd3_runtime.main(sys.argv[2:]))
 """
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): a subprocess; -m slow runs it.
 def test_numpy_runtime_runs_without_jax(rollout, tmp_path):
     ex = export.load(os.path.join(PRETRAINED, "otd3-path-mid"), 2)
     npz, _, _ = export.write_numpy(ex, str(tmp_path / "mid.npz"))
@@ -166,6 +167,7 @@ def test_numpy_runtime_runs_without_jax(rollout, tmp_path):
     np.testing.assert_allclose(np.load(tmp_path / "act.npy"), np.asarray(ex.policy(ex.params, obs)), rtol=0, atol=TOL)
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an env program of its own; -m slow runs it.
 def test_runtime_observation_and_command_match_the_env(rollout, tmp_path):
     """`Policy.observation` from the state's physical quantities equals the env's observation, and
     `Policy.command` equals `kinematics.execute`."""

@@ -36,6 +36,7 @@ def test_single_env_passes_gymnasium_check_env():
     assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an env program of its own; -m slow runs it.
 def test_single_env_episode_ends_and_jits_once():
     env = NavGymEnv("eval-2", **OPTIONS)
     env.reset(seed=0)
@@ -54,6 +55,7 @@ def test_single_env_episode_ends_and_jits_once():
     assert ends == [(False, True), (False, True)]  # 8 steps of 0.25 s: truncated, not terminated.
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): two env programs; -m slow runs it.
 def test_vector_env_equals_step_batch():
     n, steps, seed = 6, 20, 11
     nav = E.make("eval-3", **OPTIONS)

@@ -45,6 +45,7 @@ def td3_trainer():
     return T.make_trainer(tiny("algo=td3", "learning_starts=100000"))  # Only collect; update by hand.
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): a training program of its own; -m slow runs it.
 def test_delayed_actor_and_target_updates(td3_trainer):
     tr = td3_trainer
     ts = _filled(tr)
@@ -80,6 +81,7 @@ def test_time_outs_are_stored_as_non_terminal():
     assert np.array_equal(term, np.abs(rew) > 2000)  # Terminal exactly on arrivals and collisions.
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): a training program of its own; -m slow runs it.
 def test_hindsight_final_relabels_goal_reward_and_arrival():
     tr = T.make_trainer(tiny("algo=otd3", "scenario=train-dynamic2", "env.safety_filter=false",
                              "learning_starts=100000", "her.strategy=final", "env.episode_time=5.0"))
@@ -228,6 +230,7 @@ def test_trains_any_brax_env():
     assert after > before + 0.1, (before, after)
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): a training program of its own; -m slow runs it.
 def test_egocentric_networks_see_the_robot_frame_view():
     tr, plain = T.make_trainer(tiny("learner.egocentric=true")), T.make_trainer(tiny())
     ts = _filled(tr, 1)
@@ -312,6 +315,7 @@ def test_four_simulated_devices_train(tmp_path):
     assert "OK" in res.stdout
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): a training program of its own; -m slow runs it.
 def test_scenario_mixture_splits_copies():
     """scenario=a+b: copy i trains in scenario i mod 2, from the first reset and after respawns."""
     cfg = tiny("algo=td3", "scenario=train-dynamic2+eval-2", "learning_starts=100000", "env.num_beams=36")

@@ -89,6 +89,7 @@ def test_distance_field_equals_dijkstra(env1, env_mid, scene1, goal, clearance):
     assert np.all(got[~reach] >= 0.5 * FAR)
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): a large field; -m slow runs it.
 def test_distance_field_open_arena_is_near_euclidean():
     env = make("eval-2", path_hint=True)
     scene = env.reset(jax.random.PRNGKey(0)).pipeline_state.scene.replace(
@@ -232,6 +233,7 @@ def test_env_observation_and_reward_with_path_hint(env1):
         np.testing.assert_allclose(nst.reward, r, rtol=1e-5)
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): its own path-hint env, two programs; -m slow runs it.
 def test_step_batch_with_path_hint_equals_vmapped_step(env1):
     n = 64
     env = make("eval-1", path_hint=True, safety_filter=True, max_episode_steps=4)
@@ -249,6 +251,7 @@ def test_step_batch_with_path_hint_equals_vmapped_step(env1):
     assert np.all(np.isfinite(np.asarray(st.obs)))
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): eager env calls; -m slow runs it.
 def test_with_goal_restarts_the_episode(env1):
     st = env1.reset(jax.random.PRNGKey(3))
     goal = jnp.asarray([7.0, 1.0])

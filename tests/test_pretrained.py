@@ -15,7 +15,7 @@ ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
 
 FOLDERS = [("otd3", "otd3"), ("td3", "td3"), ("dqn", "dqn"), ("otd3-evade", "otd3"), ("otd3-path", "otd3"),
            ("otd3-path-near22", "otd3"), ("otd3-path-mid", "otd3"), ("otd3-path-mix", "otd3"), ("otd3-path-ahead", "otd3")]
-DEFAULT = ("otd3", "dqn", "otd3-path-ahead")  # The rest under -m slow (the default suite's budget).
+DEFAULT = ("otd3",)  # The rest under -m slow (the default suite's budget).
 
 
 @pytest.mark.parametrize("folder,algo", [pytest.param(f, a, marks=() if f in DEFAULT else pytest.mark.slow)
@@ -46,10 +46,11 @@ def test_load_policy_rejects_a_folder_without_one(tmp_path):
 
 def test_pretrained_otd3_plus_is_its_preset():
     """pretrained/otd3-plus was trained by `preset=otd3-plus num_seeds=3`: its saved config is the
-    preset's in every key but where the run lived and its logging."""
+    preset's in every key but where the run lived, its logging and the in-training evaluation's
+    budget (eval_steps: 240 then, 0 since the evaluation became the protocol; it trains nothing)."""
     from otd3_jax.learner.config import parse_overrides
     from otd3_jax.learner.run import config_changes, policy_config
 
     saved = policy_config(os.path.join(ROOT, "otd3-plus"))
-    preset = parse_overrides(["preset=otd3-plus", "num_seeds=3"])
+    preset = parse_overrides(["preset=otd3-plus", "num_seeds=3", f"eval_steps={saved.eval_steps}"])
     assert config_changes(saved, preset) == {}

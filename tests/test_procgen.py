@@ -94,6 +94,7 @@ def test_no_training_path_selects_the_test_split():
     assert set(SPLITS["dev"].seeds).isdisjoint(TEST_SEEDS) and "procgen-test" in SPLITS["test"].scenarios
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): a procgen env step; -m slow runs it.
 def test_procgen_env_draws_new_layouts_at_respawn():
     """`procgen`: each copy's reset draws its own layout; a respawn draws another; pedestrians as drawn."""
     env = E.make("procgen", share_with=("procgen",), num_beams=36, obs_bins=0)
@@ -119,6 +120,7 @@ def test_procgen_env_draws_new_layouts_at_respawn():
     assert changed.sum() >= 4
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): a layout-list env; -m slow runs it.
 def test_layout_list_spreads_over_copies():
     """scenario_batch: copy i in layout i mod count, each with its own pedestrians and model."""
     env = E.make("procgen-dev", share_with=("procgen-dev",), num_beams=36, obs_bins=0)
@@ -133,6 +135,7 @@ def test_layout_list_spreads_over_copies():
     np.testing.assert_array_equal(np.asarray(st.pipeline_state.peds.mask).sum(-1), np.asarray(b.num_peds))
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an env of its own; -m slow runs it.
 def test_mixed_pedestrian_models(tmp_path):
     """A social_force YAML evaluated beside a random_walk preset walks by social force (was: randomly)."""
     path = tmp_path / "sf.yaml"

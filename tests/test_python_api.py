@@ -52,6 +52,7 @@ def test_make_train_trains_any_brax_env():
     assert float(ev["avg_reward"]) > before + 0.1, (before, float(ev["avg_reward"]))
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): a training run; -m slow runs it.
 def test_run_and_load_policy_on_any_brax_env(tmp_path):
     """`run(cfg, env=...)` trains the point env; `load_policy(path, env=...)` gives back the same actions."""
     env, calls = PointEnv(), []

@@ -49,6 +49,7 @@ def test_readme_has_blocks():
     assert len(blocks("python")) >= 2 and len(commands()) >= 10
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): loads, rolls out and exports pretrained policies; -m slow runs it.
 def test_readme_commands_and_snippets(scratch, capsys):
     import importlib
 

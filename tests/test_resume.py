@@ -121,6 +121,7 @@ def test_plain_resume_continues_to_the_runs_own_total_steps(finished, tmp_path, 
     assert read(os.path.join(d, "config.yaml")) == config  # No override: the config is not rewritten.
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): two resumed runs; -m slow runs it.
 def test_moved_and_copied_runs_resume_from_their_own_checkpoints(finished, tmp_path):
     half = f"total_steps={2 * CHUNK}"
     R.run(tiny(half, "checkpoint_every=1", f"run_dir={tmp_path / 'orig'}"), log=quiet)
@@ -162,6 +163,7 @@ def test_resume_applies_safe_overrides_and_refuses_the_rest_before_compiling(fin
     assert [r["chunk"] for r in rows(d)] == [0, 1, 2, 3, 4]
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): a run of its own; -m slow runs it.
 def test_resume_without_the_buffer_warns(finished, tmp_path):
     d = killed_copy(finished[0], tmp_path / "run")
     marker = os.path.join(d, "checkpoints", "latest.json")
@@ -200,6 +202,7 @@ def test_resume_of_a_missing_folder_is_a_clear_error(tmp_path, monkeypatch, caps
     assert not os.path.exists(missing)
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): a run of its own; -m slow runs it.
 def test_resume_drops_metrics_rows_of_chunks_after_the_checkpoint(finished, tmp_path):
     d = killed_copy(finished[0], tmp_path / "run")  # Rows 0-3 logged, checkpoint 1: chunks 2 and 3 rerun.
     with open(os.path.join(d, "metrics.jsonl"), "a") as f:
@@ -213,6 +216,7 @@ def test_resume_drops_metrics_rows_of_chunks_after_the_checkpoint(finished, tmp_
     assert read(os.path.join(d, "config.yaml")) == config
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): a run of its own; -m slow runs it.
 def test_eval_keys_differ_from_every_training_key(tmp_path, monkeypatch):
     """Seed s's evaluation must not replay the training of any seed (no key derived by a shared split)."""
     train_keys, eval_keys = [], []

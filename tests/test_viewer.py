@@ -23,6 +23,7 @@ def rollout():
     return env, states
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): renders a pretrained rollout; -m slow runs it.
 def test_png(rollout, tmp_path):
     env, states = rollout
     path = tmp_path / "frame.png"
@@ -36,6 +37,7 @@ def test_png(rollout, tmp_path):
     assert np.array_equal(np.asarray(Image.open(tmp_path / "es.png").convert("RGB")), img)
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): renders a pretrained rollout; -m slow runs it.
 def test_gif_list_and_stacked(rollout, tmp_path):
     env, states = rollout
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *states)
@@ -48,6 +50,7 @@ def test_gif_list_and_stacked(rollout, tmp_path):
             assert np.asarray(im.convert("RGB")).std() > 0
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): renders a pretrained rollout; -m slow runs it.
 def test_rejects_batched_state(rollout, tmp_path):
     env, states = rollout
     batched = jax.tree.map(lambda x: jnp.stack([x, x]), states[0])

@@ -104,14 +104,17 @@ def materialize(fn, probe: jax.Array):
     `probe > inf` is false for every value, NaN included, but only at run time.
     """
     first = jnp.ravel(probe)[0] if jnp.size(probe) else jnp.float32(0.0)
-    # fn is traced once, into a jaxpr that gives both the loop's initial shapes and its body: tracing
-    # it for the shapes and again for the body doubled the cost at every level of nested fences
-    # (an env step traced in ~30 s instead of a few).
+    # fn is traced once, into a jaxpr that gives both the loop's initial shapes and its body
+    # (eval_shape traced it a second time: 7 % of an env step's trace).
     closed, shapes = jax.make_jaxpr(fn, return_shape=True)()
-    init = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    # The initial value depends on `first` (it is zeros all the same), so under vmap it is batched
+    # like the body's result: the loop's batching rule then batches the body once, not twice (an env
+    # step traced in 16 s instead of 30).
+    never = first > jnp.inf
+    init = jax.tree.map(lambda s: jnp.where(never, jnp.ones(s.shape, s.dtype), jnp.zeros(s.shape, s.dtype)), shapes)
     tree, run = jax.tree.structure(shapes), jax.extend.core.jaxpr_as_fun(closed)
     return jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros((), bool), jax.tree.unflatten(tree, run())),
-                              (~(first > jnp.inf), init))[1]
+                              (~never, init))[1]
 
 
 # The queries below loop over objects in Python (unrolled at trace time) instead of broadcasting
