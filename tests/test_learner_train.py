@@ -122,7 +122,7 @@ def test_hindsight_final_relabels_goal_reward_and_arrival():
 
 @pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
 def test_resume_continues_exactly(tmp_path):
-    args = ["algo=td3", "learning_starts=160", "checkpoint_every=1", "eval_every=0"]
+    args = ["algo=td3", "learning_starts=160", "checkpoint_every=1", "eval_every=0", "checkpoint_buffer=true"]
     full = run(tiny(*args, "total_steps=640", f"run_dir={tmp_path / 'full'}"), log=lambda s: None)
     run(tiny(*args, "total_steps=320", f"run_dir={tmp_path / 'part'}"), log=lambda s: None)
     resumed = run(tiny(*args, "total_steps=640", f"resume={tmp_path / 'part'}"), log=lambda s: None)
