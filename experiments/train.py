@@ -10,10 +10,10 @@
 
 Resume continues a run in its own directory from its latest checkpoint, with the run's saved
 config.yaml as the base: only total_steps, eval_every, eval_envs, eval_targets, eval_steps,
-checkpoint_every, checkpoint_buffer, keep_checkpoints and progress may be given with it (`RESUME_OVERRIDES` in
-otd3_jax/learner/run.py says why); any other key is an error before anything compiles. A resume is
-bitwise the uninterrupted run when its checkpoints hold the replay buffer (checkpoint_buffer=true);
-otherwise the buffer refills from the restored policy (a warning says so).
+checkpoint_every, checkpoint_buffer, keep_checkpoints and progress may be given with it
+(`RESUME_OVERRIDES` in otd3_jax/learner/run.py says why); any other key is an error before anything
+compiles. A resume is bitwise the uninterrupted run when its checkpoints hold the replay buffer
+(checkpoint_buffer=true); otherwise the buffer refills from the restored policy (a warning says so).
 
 What a run prints: the resolved config (also saved as <run_dir>/config.yaml), "compiling ..." while
 the training chunk and the evaluation compile (minutes on a CPU the first time; JAX's cache makes
@@ -28,8 +28,8 @@ The run directory holds metrics.jsonl (a row per chunk), tb/ (TensorBoard), the 
 keep_checkpoints checkpoints and, at the end, policy/ (what evaluate, benchmark and export read).
 
 Top-level keys: preset algo scenario eval_scenario seed num_seeds num_envs total_steps buffer_size
-learning_starts chunk_steps eval_every eval_envs eval_targets eval_steps checkpoint_every checkpoint_buffer
-keep_checkpoints run_dir resume progress; nested groups: env.* learner.* her.* curriculum.* (see
+learning_starts chunk_steps eval_every eval_envs eval_targets eval_steps checkpoint_every
+checkpoint_buffer keep_checkpoints run_dir resume progress; nested groups: env.* learner.* her.* curriculum.* (see
 otd3_jax/learner/config.py for every key with its meaning). An unknown key or a bad value is an
 error before anything compiles (with the nearest key: "did you mean 'learner.batch_size'?").
 """

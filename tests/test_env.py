@@ -469,7 +469,7 @@ def test_copies_are_independent_under_vmap(env, step_fn, start):
     assert trees_bitwise_equal(permute(s1), s2)
 
 
-@pytest.mark.slow  # Default-suite budget (issue 17): a second env program (golden rollouts cover step_batch); -m slow runs it.
+@pytest.mark.slow  # Default-suite budget (issue 17): a second env program (golden covers step_batch).
 def test_step_batch_equals_vmapped_step(env, step_fn, start):
     """The compacted auto-reset gives what vmap(step) gives, step by step, with several passes per step."""
     step_batch = jax.jit(lambda s, a: env.step_batch(s, a, chunk=3))
