@@ -146,3 +146,35 @@ def test_the_dwa_demonstrator_is_the_dwa_baseline_on_each_observation():
     np.testing.assert_array_equal(np.asarray(d(obs)), np.asarray(dwa.make_dwa(env)(None, obs)))
     with pytest.raises(ValueError, match="action_mode='omni'"):
         parse_overrides(["learner.demo=dwa", "env.action_mode=unicycle"])
+
+
+def test_collected_demo_labels_are_stored_beside_the_action_and_serve_the_actor_loss():
+    """learner.demo_label=collect: every stored transition holds [action | demo(obs)], and the actor loss on
+    the stored labels equals the one that labels the sampled observations at update time."""
+    from otd3_jax.learner import networks
+    from otd3_jax.learner import train as T
+    from tests.test_learner_train import _filled, tiny
+
+    tr = T.make_trainer(tiny("env.path_hint=true", "her.strategy=none", "learner.demo=hint", "learner.demo_weight=1",
+                             "learner.demo_label=collect", "learning_starts=100000"))
+    ts = _filled(tr, 1)
+    v = B.view(ts.buffer)
+    written = np.asarray(v["episode"]) >= 0
+    A = tr.env.action_size
+    assert v["action"].shape[-1] == 2 * A and written.sum() == 16 * 10
+    demo = networks.demonstrator("hint", tr.env)
+    obs, labels = np.asarray(v["obs"])[written], np.asarray(v["action"])[written][:, A:]
+    np.testing.assert_allclose(labels, np.asarray(demo(jnp.asarray(obs))), atol=1e-6)
+    assert np.abs(labels).max() > 0.5  # Real labels, not the zero fill.
+
+    actor, critic = networks.Actor((32, 32), A), networks.TwinCritic((32, 32))
+    o = jnp.asarray(obs[:24])
+    pa, pc = actor.init(jax.random.PRNGKey(1), o), critic.init(jax.random.PRNGKey(2), o, jnp.zeros((24, A)))
+    _, actor_loss = L.make_td3_losses(actor, critic, 0.99, 0.2, 0.5, demo, demo_rows=16)
+    now = actor_loss(pa, pc, {"obs": o}, 1.0)[0]
+    stored = actor_loss(pa, pc, {"obs": o, "demo": jnp.asarray(labels[:24])}, 1.0)[0]
+    assert float(stored) == pytest.approx(float(now), rel=1e-6)
+    for bad, word in [(["learner.demo_label=later"], "one of"),
+                      (["learner.demo_label=collect", "her.strategy=final"], "relabelled goal")]:
+        with pytest.raises(ValueError, match=word):
+            parse_overrides(bad)

@@ -21,6 +21,7 @@ ALGOS = ("otd3", "td3", "dqn")
 HER_STRATEGIES = ("none", "final", "future")
 ACTION_PRIORS = ("none", "hint", "hint-mix")
 DEMOS = ("none", "hint", "dwa")
+DEMO_LABELS = ("update", "collect")
 
 
 @dataclass(frozen=True)
@@ -97,9 +98,15 @@ class LearnerConfig:
     # Imitate only where the critic rates the demonstrator's action above the actor's (Nair et al.
     # 2018's Q-filter), so the actor may leave the follower where it has learned better.
     demo_filter: bool = False
-    # Rows of each batch the demonstrator labels (the first ones of a uniform sample; 0 = all), so that a
-    # costly demonstrator (DWA simulates ~100 candidate twists per row) labels fewer.
+    # Rows of each batch the imitation term uses (the first ones of a uniform sample; 0 = all). With
+    # demo_label=update the demonstrator labels them at every actor update, so a costly one (DWA
+    # simulates ~100 candidate twists per row) labels fewer.
     demo_rows: int = 0
+    # When the demonstrator labels an observation: "update" (the sampled rows, at every actor update) or
+    # "collect" (each transition once, as it is collected, its label stored in the buffer beside the
+    # action: num_envs labels per env step, whatever the batch). Needs her.strategy=none (a relabelled
+    # goal would outdate the stored label).
+    demo_label: str = "update"
     # Not in the paper: CAPS's temporal smoothness term in the actor loss (`losses.temporal_smoothness`),
     # weight on mean ||mu(s) - mu(s')||^2 (0 = off). A TD3 algo.
     smooth_weight: float = 0.0
@@ -308,6 +315,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("learner.demo_decay", 0.0 <= L.demo_decay <= 1.0, "in [0, 1]", L.demo_decay)
     _check("learner.demo_rows", 0 <= L.demo_rows <= L.batch_size, f"in [0, learner.batch_size={L.batch_size}]",
            L.demo_rows)
+    _check("learner.demo_label", L.demo_label in DEMO_LABELS, f"one of {DEMO_LABELS}", L.demo_label)
+    _check("learner.demo_label", L.demo_label == "update" or cfg.her.strategy == "none",
+           f"'update' with her.strategy={cfg.her.strategy!r} (a relabelled goal outdates a stored label)",
+           L.demo_label)
     _check("learner.prior_mix", 0.0 < L.prior_mix < 1.0, "in (0, 1)", L.prior_mix)
     _check("curriculum.first_fraction", 0.0 <= cfg.curriculum.first_fraction <= 1.0, "in [0, 1]",
            cfg.curriculum.first_fraction)

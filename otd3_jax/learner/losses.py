@@ -82,7 +82,8 @@ def make_td3_losses(actor, critic, discount: float, policy_noise: float, noise_c
     actor_loss(actor_params, critic_params, batch, demo_weight) -> (loss, aux): TD3's, or with a
       demonstrator `demo` (obs (B, D) -> actions (B, A)) `demo_actor_loss`, with `demo_filter` only
       on rows where Q_1(s, demo(s)) > Q_1(s, mu(s)) (Nair et al. 2018's Q-filter), on the first
-      `demo_rows` rows of the batch (0: all; a costly demonstrator labels fewer); plus smooth_weight *
+      `demo_rows` rows of the batch (0: all; a costly demonstrator labels fewer), its labels
+      batch["demo"] (B, A) where the batch has them (stored at collection); plus smooth_weight *
       `temporal_smoothness` when smooth_weight > 0.
     """
 
@@ -102,8 +103,9 @@ def make_td3_losses(actor, critic, discount: float, policy_noise: float, noise_c
         if demo is None:
             loss = -jnp.mean(q1)
         else:
-            labelled = batch["obs"][:demo_rows] if demo_rows else batch["obs"]
-            d = demo(labelled)
+            rows = slice(0, demo_rows or None)
+            labelled = batch["obs"][rows]
+            d = batch["demo"][rows] if "demo" in batch else demo(labelled)  # Stored at collection, or now.
             better = None
             if demo_filter:  # Nair et al. 2018's Q-filter: imitate only where the critic rates the demo higher.
                 q_demo, _ = critic.apply(critic_params, labelled, d)

@@ -35,6 +35,8 @@ def make_agent(cfg: TrainConfig, env) -> Agent:
     mix = lc.prior_mix if lc.action_prior == "hint-mix" else 0.0
     actor, critic = networks.Actor(hidden, act_dim, view, prior, mix), networks.TwinCritic(hidden, view)
     demo = networks.demonstrator(lc.demo, env)
+    # demo_label=collect: the buffer stores [action | demo(obs)] (2 A) and each batch is split back.
+    collect = demo is not None and lc.demo_label == "collect"
     critic_loss, actor_loss = losses.make_td3_losses(actor, critic, lc.discount, lc.policy_noise, lc.noise_clip,
                                                      demo, lc.smooth_weight, lc.demo_filter, lc.demo_rows)
     a_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.actor_lr))
@@ -51,18 +53,21 @@ def make_agent(cfg: TrainConfig, env) -> Agent:
         return actor.apply(params["actor"], obs)
 
     def act(params, obs, key, env_steps):
-        """Uniform actions during the warm-up (`learning_starts`), then mu(s) + N(0, expl_noise^2), clipped."""
+        """Uniform actions during the warm-up (`learning_starts`), then mu(s) + N(0, expl_noise^2), clipped;
+        stored with the demonstrator's label of obs beside them when demo_label=collect."""
         k_r, k_n = jax.random.split(key)
         warm = env_steps < cfg.learning_starts
         mu = actor.apply(params["actor"], obs)
         noisy = jnp.clip(mu + lc.expl_noise * jax.random.normal(k_n, mu.shape), -1.0, 1.0)
         a = jnp.where(warm, jax.random.uniform(k_r, mu.shape, minval=-1.0, maxval=1.0), noisy)
-        return a, a
+        return a, (jnp.concatenate([a, demo(obs)], axis=-1) if collect else a)
 
     def update(ts, sample: Sampler, key):
         """A critic update; the actor and the targets every `policy_delay` critic updates."""
         k_b, k_n = jax.random.split(key)
         batch = sample(k_b)
+        if collect:
+            batch = dict(batch, action=batch["action"][:, :act_dim], demo=batch["action"][:, act_dim:])
         (c_loss, aux), g = jax.value_and_grad(critic_loss, has_aux=True)(
             ts.params["critic"], ts.target["actor"], ts.target["critic"], batch, k_n)
         upd, c_opt = c_tx.update(g, ts.opt["critic"], ts.params["critic"])
@@ -88,4 +93,4 @@ def make_agent(cfg: TrainConfig, env) -> Agent:
                  relabelled=jnp.mean(batch["relabelled"].astype(jnp.float32)))
         return ts, m
 
-    return Agent(init=init, act=act, update=update, policy=policy, store_dim=act_dim)
+    return Agent(init=init, act=act, update=update, policy=policy, store_dim=2 * act_dim if collect else act_dim)

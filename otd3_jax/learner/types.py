@@ -25,4 +25,4 @@ class Agent(NamedTuple):
     # gradient update; metrics critic_loss, actor_loss, q, actor_count, relabelled (all ()).
     update: Callable[[Any, Sampler, jax.Array], tuple[Any, dict]]
     policy: Callable[[Params, jax.Array], jax.Array]  # (params, obs (..., D)) -> deterministic action (..., A)
-    store_dim: int  # Width of the action the buffer stores: A (TD3) or 1, the twist index (DQN).
+    store_dim: int  # Width of the action the buffer stores: A (TD3; 2 A with the demonstrator's label) or 1 (DQN).
