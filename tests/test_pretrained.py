@@ -46,11 +46,10 @@ def test_load_policy_rejects_a_folder_without_one(tmp_path):
 
 def test_pretrained_otd3_plus_is_its_preset():
     """pretrained/otd3-plus was trained by `preset=otd3-plus num_seeds=3`: its saved config is the
-    preset's in every key but where the run lived, its logging and the in-training evaluation's
-    budget (eval_steps: 240 then, 0 since the evaluation became the protocol; it trains nothing)."""
+    preset's in every key but where the run lived and its logging."""
     from otd3_jax.learner.config import parse_overrides
     from otd3_jax.learner.run import config_changes, policy_config
 
     saved = policy_config(os.path.join(ROOT, "otd3-plus"))
-    preset = parse_overrides(["preset=otd3-plus", "num_seeds=3", f"eval_steps={saved.eval_steps}"])
+    preset = parse_overrides(["preset=otd3-plus", "num_seeds=3"])
     assert config_changes(saved, preset) == {}

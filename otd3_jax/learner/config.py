@@ -390,12 +390,13 @@ NAMED_PRESETS: dict[str, list[str]] = {
     # evasive filter looking 4 actions (1 s) ahead at pedestrians, a new procedural layout at every
     # respawn beside the crowded and rooms layouts, 5-step TD targets, and the actor regularised
     # towards the DWA local planner's action (`otd3_jax.dwa`, steering by the lidar towards the hint's
-    # waypoint) at training time (TD3+BC's form; its network alone acts).
+    # waypoint) at training time (TD3+BC's form; its network alone acts), every transition labelled
+    # once as it is collected.
     # docs/experiments.md has the evidence for each, chosen on the dev split.
     "otd3-plus": ["algo=otd3", "env.safety_fallback=evade", "env.safety_horizon=4", "env.path_hint=true",
                   "env.path_clearance=0.4", "env.reward.near_threshold=0.4", "env.lidar_history=2", "her.strategy=none",
                   "scenario=procgen+train-crowded+train-rooms", "eval_scenario=procgen-dev", "curriculum.enabled=false",
-                  "learner.n_step=5", "learner.demo=dwa", "learner.demo_weight=0.5", "learner.demo_rows=256",
+                  "learner.n_step=5", "learner.demo=dwa", "learner.demo_weight=0.5", "learner.demo_label=collect",
                   "total_steps=1024000",
                   "eval_every=10", "checkpoint_every=10", "checkpoint_buffer=false"],
 }

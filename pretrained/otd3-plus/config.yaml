@@ -10,11 +10,12 @@ learning_starts: 10000
 chunk_steps: 50
 eval_every: 10
 eval_envs: 64
-eval_steps: 240
+eval_targets: 2
+eval_steps: 0
 checkpoint_every: 10
 checkpoint_buffer: false
 keep_checkpoints: 3
-run_dir: runs/plus3
+run_dir: runs/plus-collect
 resume: ''
 progress: true
 env:
@@ -60,7 +61,8 @@ learner:
   demo_weight: 0.5
   demo_decay: 0.0
   demo_filter: false
-  demo_rows: 256
+  demo_rows: 0
+  demo_label: collect
   smooth_weight: 0.0
   override_reward: -2500.0
   dqn_lr: 0.0003
