@@ -3,7 +3,11 @@
 The observations: 16 copies of pretrained/otd3-path-mix (seed 0) driving in eval-2 for 63 steps
 (1,008 observations, with the path hint). Policies without the hint take the same observations
 with the 3 hint entries removed: what a hint-free env would observe in those states (the layout
-is otherwise the same).
+is otherwise the same). The default suite reads them from tests/golden/export_obs.npz (the rollout
+is an env program of its own, a minute of compiling); a slow test checks that file against a fresh
+rollout. Regenerate it when a change is meant to alter rollouts:
+
+    python tests/test_export.py --write
 """
 
 import functools
@@ -29,11 +33,11 @@ from experiments import export as export_cmd
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PRETRAINED = os.path.join(ROOT, "pretrained")
+OBS_FILE = os.path.join(ROOT, "tests", "golden", "export_obs.npz")
 TOL = 1e-5
 
 
-@pytest.fixture(scope="module")
-def rollout():
+def make_rollout():
     """(observations (1008, 59) with the hint, states of the last step, env) from a pretrained policy."""
     params, cfg, policy = load_policy(os.path.join(PRETRAINED, "otd3-path-mix"))
     p0 = jax.tree.map(lambda x: x[0], params)
@@ -45,6 +49,26 @@ def rollout():
         st = step(st)
         obs.append(np.asarray(st.obs))
     return np.concatenate(obs), st, env
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    return make_rollout()
+
+
+@pytest.fixture(scope="module")
+def observations():
+    """The committed (1008, 59) observations of `make_rollout` (float32)."""
+    with np.load(OBS_FILE, allow_pickle=False) as f:
+        return f["obs"]
+
+
+@pytest.mark.slow  # Default-suite budget (issue 17): an env program of its own; -m slow runs it.
+def test_committed_observations_are_the_rollouts(observations, rollout):
+    # The first steps to float rounding; later ones may part on another CPU family (see test_golden).
+    assert observations.shape == rollout[0].shape and observations.dtype == np.float32
+    np.testing.assert_allclose(observations[:16 * 8], rollout[0][:16 * 8], rtol=0, atol=1e-4)
+    assert np.isfinite(observations).all() and np.abs(observations).max() > 0.5
 
 
 def _without_hint(obs: np.ndarray) -> np.ndarray:
@@ -89,10 +113,10 @@ CASES = {  # name -> (policy folder, observations with the hint?)
 
 
 @pytest.mark.parametrize("case", [pytest.param(c, marks=() if c == "otd3" else pytest.mark.slow) for c in CASES])
-def test_numpy_and_onnx_equal_the_jax_policy(case, rollout, synthetic_dir, tmp_path):
+def test_numpy_and_onnx_equal_the_jax_policy(case, observations, synthetic_dir, tmp_path):
     folder, hinted = CASES[case]
     run_dir = synthetic_dir if folder is None else os.path.join(PRETRAINED, folder)
-    obs = rollout[0] if hinted else _without_hint(rollout[0])
+    obs = observations if hinted else _without_hint(observations)
     assert obs.shape[0] >= 1000
     ex = export.load(run_dir, 0)
     ref = np.asarray(jax.jit(ex.policy)(ex.params, obs))
@@ -127,11 +151,11 @@ def test_numpy_and_onnx_equal_the_jax_policy(case, rollout, synthetic_dir, tmp_p
         np.testing.assert_allclose(got["action"], ref, rtol=0, atol=TOL)
 
 
-def test_jax2onnx_engine_equals_the_jax_policy(rollout, tmp_path):
+def test_jax2onnx_engine_equals_the_jax_policy(observations, tmp_path):
     pytest.importorskip("jax2onnx")  # Optional: not installable beside orbax-checkpoint >= 0.12 (docs/deploy.md).
     ort = pytest.importorskip("onnxruntime")
     ex = export.load(os.path.join(PRETRAINED, "otd3-path-mix"), 1)
-    obs = rollout[0]
+    obs = observations
     path, _ = export.write_onnx(ex, str(tmp_path / "j.onnx"), engine="jax2onnx")
     sess = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
     got = sess.run(None, {sess.get_inputs()[0].name: obs})[0]
@@ -154,10 +178,10 @@ sys.exit(otd3_runtime.main(sys.argv[2:]))
 
 
 @pytest.mark.slow  # Default-suite budget (issue 17): a subprocess; -m slow runs it.
-def test_numpy_runtime_runs_without_jax(rollout, tmp_path):
+def test_numpy_runtime_runs_without_jax(observations, tmp_path):
     ex = export.load(os.path.join(PRETRAINED, "otd3-path-mid"), 2)
     npz, _, _ = export.write_numpy(ex, str(tmp_path / "mid.npz"))
-    obs = rollout[0]
+    obs = observations
     np.save(tmp_path / "obs.npy", obs)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     res = subprocess.run([sys.executable, "-c", BLOCKER, str(tmp_path), npz, str(tmp_path / "obs.npy"),
@@ -213,3 +237,11 @@ def test_command_line_exit_status(tmp_path):
                          env={**os.environ, "PYTHONPATH": ROOT})
     assert res.returncode == 2
     assert "format='tflite' is invalid: must be one of ('onnx', 'numpy')" in res.stderr
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] != ["--write"]:
+        sys.exit(f"usage: python {sys.argv[0]} --write   (regenerates {OBS_FILE})")
+    obs = make_rollout()[0]
+    np.savez_compressed(OBS_FILE, obs=obs)
+    print(f"{OBS_FILE}: {obs.shape} {obs.dtype}")
