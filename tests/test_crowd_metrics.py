@@ -1,5 +1,6 @@
 """Crowd-navigation metrics of the evaluation protocol (docs/metrics.md) on scripted cases of known value."""
 
+import copy
 import math
 
 import jax
@@ -18,17 +19,18 @@ def stand(params, obs):
     return jnp.zeros((*obs.shape[:-1], 3), jnp.float32)
 
 
-def parked_env(gap: float):
-    """An env whose reset puts the robot at (3, 4) and its one pedestrian, at speed 0, `gap` m edge to
-    edge to its right (+x); the standing robot then times out every episode beside it."""
-    env = E.make(PARKED, share_with=(), num_beams=36, obs_bins=12, episode_time=2.0)
-    p, base = env.params, env.reset_with
+def parked_env(base_env, gap):
+    """A copy of `base_env` (a PARKED env) whose reset puts the robot at (3, 4) and its one pedestrian, at speed 0, `gap` m edge to
+    edge to its right (+x); the standing robot then times out every episode beside it. `gap` may be
+    traced, so that one program serves every gap."""
+    env = copy.copy(base_env)
+    p, base = env.params, base_env.reset_with
 
     def reset_with(key, scenario, coefs=None):
         st = base(key, scenario, coefs)
         es = st.pipeline_state
         pose = jnp.array([3.0, 4.0, 0.0], jnp.float32)
-        ped = pose[:2] + jnp.array([p.robot_radius + p.ped_radius + gap, 0.0], jnp.float32)
+        ped = pose[:2] + jnp.stack([p.robot_radius + p.ped_radius + gap, 0.0]).astype(jnp.float32)
         zero = jnp.zeros_like(es.peds.pref_speed)
         peds = es.peds.replace(pos=es.peds.pos.at[0].set(ped), waypoint=es.peds.waypoint.at[0].set(ped),
                                vel=jnp.zeros_like(es.peds.vel), pref_speed=zero, timer=zero + 1e3)
@@ -40,10 +42,28 @@ def parked_env(gap: float):
     return env
 
 
-@pytest.mark.parametrize("gap, inside", [(0.15, True), (3.0, False)])
-def test_parked_pedestrian_beside_a_standing_robot(gap, inside):
-    env = parked_env(gap)
-    a = jax.device_get(make_protocol(env, stand, targets=3, copies=2)(None, jax.random.PRNGKey(0), env.scenario))
+GAPS = (0.15, 3.0)  # Inside the discomfort distance, and well outside it.
+
+
+@pytest.fixture(scope="module")
+def base_env():
+    return E.make(PARKED, share_with=(), num_beams=36, obs_bins=12, episode_time=2.0)
+
+
+@pytest.fixture(scope="module")
+def parked_attempts(base_env):
+    """Attempts with fields (len(GAPS), copies, targets): every gap in one compiled program."""
+    def run(gap):
+        env = parked_env(base_env, gap)
+        return make_protocol(env, stand, targets=3, copies=2)(None, jax.random.PRNGKey(0), env.scenario)
+
+    return jax.device_get(jax.jit(jax.vmap(run))(jnp.asarray(GAPS, jnp.float32)))
+
+
+@pytest.mark.parametrize("gap, inside", [(GAPS[0], True), (GAPS[1], False)])
+def test_parked_pedestrian_beside_a_standing_robot(gap, inside, base_env, parked_attempts):
+    env = base_env
+    a = jax.tree.map(lambda x: x[GAPS.index(gap)], parked_attempts)
     assert np.all(a.outcome == 3)  # Time-outs: it never moves.
     np.testing.assert_allclose(a.min_ped_gap, gap, atol=1e-5)
     s = summarize(a, env.params.dt)
