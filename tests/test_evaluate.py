@@ -42,10 +42,19 @@ def away_from_goal(env):
 
 
 @pytest.fixture(scope="module")
-def straight():
+def towards_or_away():
+    """(env, protocol): one compiled protocol, 4 copies x 12 targets, whose policy drives at the goal
+    when its params are True and away from it when False (both tests share the program)."""
     env = _env()
-    a = make_protocol(env, to_goal(env), targets=12, copies=4)(None, jax.random.PRNGKey(0), env.scenario)
-    return env, jax.device_get(a)
+    at, away = to_goal(env), away_from_goal(env)
+    policy = lambda params, obs: jnp.where(params, at(None, obs), away(None, obs))  # noqa: E731
+    return env, make_protocol(env, policy, targets=12, copies=4)
+
+
+@pytest.fixture(scope="module")
+def straight(towards_or_away):
+    env, protocol = towards_or_away
+    return env, jax.device_get(protocol(jnp.bool_(True), jax.random.PRNGKey(0), env.scenario))
 
 
 def test_straight_line_policy_in_empty_arena_scores_100_percent(straight):
@@ -91,10 +100,9 @@ def test_table_columns_present_and_finite(straight, tmp_path):
                          "path_irregularity"]
 
 
-def test_policy_driving_into_the_wall_scores_zero_with_all_static_collisions():
-    env = _env()
-    a = jax.device_get(make_protocol(env, away_from_goal(env), targets=10, copies=4)(None, jax.random.PRNGKey(1),
-                                                                                       env.scenario))
+def test_policy_driving_into_the_wall_scores_zero_with_all_static_collisions(towards_or_away):
+    env, protocol = towards_or_away
+    a = jax.device_get(protocol(jnp.bool_(False), jax.random.PRNGKey(1), env.scenario))
     s = summarize(a, env.params.dt)
     assert s["success_rate"][0] == 0.0
     assert s["static_collision_rate"][0] == 1.0
