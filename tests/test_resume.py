@@ -36,12 +36,44 @@ def quiet(_msg: str) -> None:
     pass
 
 
+class LoweredChunks:
+    """Records the text of every training chunk `run` lowers while active (jax.jit spied in `run`)."""
+
+    def __init__(self):
+        self.texts, self._patch = [], pytest.MonkeyPatch()
+
+    def __enter__(self):
+        real, texts = jax.jit, self.texts
+
+        def jit(f, *args, **kwargs):
+            jitted = real(f, *args, **kwargs)
+            if getattr(f, "__name__", "") != "chunk":
+                return jitted
+
+            class Spied:
+                def lower(self, *a):
+                    low = jitted.lower(*a)
+                    texts.append(low.as_text(debug_info=False))
+                    return low
+
+            return Spied()
+
+        self._patch.setattr(R.jax, "jit", jit)
+        return self
+
+    def __exit__(self, *exc):
+        self._patch.undo()
+        return False
+
+
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
-    """A finished 4-chunk run (checkpoints after chunks 1 and 3) and its final parameters."""
+    """A finished 4-chunk run (checkpoints after chunks 1 and 3), its final parameters, and the text of
+    the training chunk it lowered."""
     d = tmp_path_factory.mktemp("finished") / "run"
-    out = R.run(tiny(f"total_steps={4 * CHUNK}", f"run_dir={d}"), log=quiet)
-    return str(d), jax.device_get(out["state"].params)
+    with LoweredChunks() as lowered:
+        out = R.run(tiny(f"total_steps={4 * CHUNK}", f"run_dir={d}"), log=quiet)
+    return str(d), jax.device_get(out["state"].params), lowered.texts
 
 
 def killed_copy(src: str, dst, chunk: int = 1) -> str:
@@ -114,7 +146,10 @@ def test_plain_resume_continues_to_the_runs_own_total_steps(finished, tmp_path, 
         assert train_cli.main([f"resume={d}"]) == 0
     assert (seen[0].total_steps, seen[0].num_envs, list(seen[0].learner.hidden)) == (4 * CHUNK, 8, [16])
     config = read(os.path.join(d, "config.yaml"))
-    assert train_cli.main([f"resume={d}"]) == 0  # For real: chunks 2 and 3, and the same policy.
+    with LoweredChunks() as lowered:
+        assert train_cli.main([f"resume={d}"]) == 0  # For real: chunks 2 and 3, and the same policy.
+    # The fresh run's program exactly (restored arrays would add sharding annotations): JAX's cache serves it.
+    assert len(finished[2]) == len(lowered.texts) == 1 and lowered.texts[0] == finished[2][0]
     params, _, _ = R.load_policy(d)
     assert trees_bitwise_equal(params["actor"], finished[1]["actor"])
     assert [r["chunk"] for r in rows(d)] == [0, 1, 2, 3]

@@ -566,7 +566,10 @@ def run(cfg: config.TrainConfig, log=print, progress_fn=None, env=None, eval_env
         log("compiling the training chunk and the evaluation (minutes on a CPU; a rerun of the same "
             "config reads JAX's cache) ...")
         t0 = time.perf_counter()
-        chunk, evaluate = chunk.lower(ts).compile(), evaluate.lower(ts.params, eval_keys).compile()
+        # Lowered from the fresh state's shapes, not from `ts`: a restored state's arrays are committed to
+        # their device, lower with sharding annotations, and would miss the cache a fresh run filled.
+        fresh = jax.eval_shape(init, train_keys)
+        chunk, evaluate = chunk.lower(fresh).compile(), evaluate.lower(fresh.params, eval_keys).compile()
         compile_s = time.perf_counter() - t0
         log(f"compiled in {compile_s:.1f}s")
         ts, last_eval = _train(cfg, run_dir, ts, range(start_chunk, n_chunks), chunk,
