@@ -20,9 +20,9 @@ def stand(params, obs):
 
 
 def parked_env(base_env, gap):
-    """A copy of `base_env` (a PARKED env) whose reset puts the robot at (3, 4) and its one pedestrian, at speed 0, `gap` m edge to
-    edge to its right (+x); the standing robot then times out every episode beside it. `gap` may be
-    traced, so that one program serves every gap."""
+    """A copy of `base_env` (a PARKED env) whose reset puts the robot at (3, 4) and its one pedestrian,
+    at speed 0, `gap` m edge to edge to its right (+x); the standing robot then times out every episode
+    beside it. `gap` may be traced, so that one program serves every gap."""
     env = copy.copy(base_env)
     p, base = env.params, base_env.reset_with
 
@@ -62,16 +62,15 @@ def parked_attempts(base_env):
 
 @pytest.mark.parametrize("gap, inside", [(GAPS[0], True), (GAPS[1], False)])
 def test_parked_pedestrian_beside_a_standing_robot(gap, inside, base_env, parked_attempts):
-    env = base_env
     a = jax.tree.map(lambda x: x[GAPS.index(gap)], parked_attempts)
     assert np.all(a.outcome == 3)  # Time-outs: it never moves.
     np.testing.assert_allclose(a.min_ped_gap, gap, atol=1e-5)
-    s = summarize(a, env.params.dt)
+    s = summarize(a, base_env.params.dt)
     want = 1.0 if inside else 0.0
     assert s["discomfort_rate"][0] == want and s["intrusion_rate"][0] == want
     assert s["min_ped_dist_m"][0] == pytest.approx(gap, abs=1e-5)
     assert s["stalled_rate"][0] == 1.0
-    assert s["stalled_s"][0] == pytest.approx(env.params.episode_time)
+    assert s["stalled_s"][0] == pytest.approx(base_env.params.episode_time)
     assert np.all(a.turning == 0.0) and not s["path_irregularity"][0] > 0.0  # No course, no turning (0 or NaN).
 
 
