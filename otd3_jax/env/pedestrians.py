@@ -28,38 +28,23 @@ SF_A_OBS, SF_B_OBS = 3.0, 0.2
 SF_A_ROBOT, SF_B_ROBOT = 3.0, 0.3
 
 
-UNROLL_CANDIDATES = 16  # Up to this many candidates, sample_free_points unrolls them (see there).
-
-
 def sample_free_points(key, scene: Scene, n: int, clearance: float, tries: int) -> tuple[jax.Array, jax.Array]:
     """Up to n points (n, 2) uniformly in the arena with `clearance` to static geometry.
 
     Rejection sampling with a fixed number of tries per point (static shapes); returns (points,
     ok (n,) bool) where ok is False for a point that found no free spot (it then gets the first try).
-    With few candidates (the per-step waypoint renewal) each is its own scalar per copy, unrolled:
-    under vmap every operation then runs over the copies, a long vector (measured 2x faster than
-    the array form); with many (placement at a respawn) unrolling would multiply compile time, so
-    they form one flat (n * tries,) vector per copy ((n, tries) = (6, 8) ran ~4x slower per point).
+    The candidates form one flat (n * tries,) vector per copy ((n, tries) = (6, 8) ran ~4x slower
+    per point). Unrolling them as scalars per copy, as the per-step waypoint renewal once did, was
+    no faster (train-crowded, 4096 copies: 24.2 vs 25.6 ms per step, best of 5) and compiled ~10 s
+    slower (docs/performance.md).
     """
     lo, hi = scene.bounds[:2] + clearance, scene.bounds[2:] - clearance
     u = fastrand.uniform(key, (2, n * tries))
     x = lo[0] + u[0] * (hi[0] - lo[0])
     y = lo[1] + u[1] * (hi[1] - lo[1])
-    if n * tries > UNROLL_CANDIDATES:
-        free = (static_clearance_xy(scene, x, y) >= clearance).astype(jnp.float32).reshape(n, tries)
-        px, py = pick_best(free, x.reshape(n, tries), y.reshape(n, tries))
-        return jnp.stack([px, py], -1), jnp.max(free, axis=-1) > 0.0
-    free = materialize(lambda: [_static_clearance_xy(scene, x[i], y[i]) >= clearance for i in range(n * tries)], x)
-    pts, oks = [], []
-    for j in range(n):  # Tries from last to first: the first free one is written last and wins.
-        i = j * tries + tries - 1
-        px, py, ok = x[j * tries], y[j * tries], free[i]
-        px, py = jnp.where(free[i], x[i], px), jnp.where(free[i], y[i], py)
-        for i in range(j * tries + tries - 2, j * tries - 1, -1):
-            px, py, ok = jnp.where(free[i], x[i], px), jnp.where(free[i], y[i], py), ok | free[i]
-        pts.append(jnp.stack([px, py]))
-        oks.append(ok)
-    return (jnp.stack(pts), jnp.stack(oks)) if pts else (jnp.zeros((0, 2), jnp.float32), jnp.zeros((0,), bool))
+    free = (static_clearance_xy(scene, x, y) >= clearance).astype(jnp.float32).reshape(n, tries)
+    px, py = pick_best(free, x.reshape(n, tries), y.reshape(n, tries))
+    return jnp.stack([px, py], -1), jnp.max(free, axis=-1) > 0.0
 
 
 def init(key: jax.Array, scene: Scene, scenario: ScenarioData, max_peds: int, ped_radius: float,
