@@ -219,6 +219,7 @@ def ped_clearance_ahead(peds: Pedestrians, px: jax.Array, py: jax.Array, ped_rad
     return materialize(fn, px)
 
 
+@jax.jit  # Traced once per shape, not at each of a step's ~30 calls (see _static_clearance_xy).
 def pick_best(score: jax.Array, *values: jax.Array) -> tuple[jax.Array, ...]:
     """For score (..., T) and values each (..., T): values[..., argmax(score)] (first maximum wins).
 
