@@ -33,10 +33,8 @@ def sample_free_points(key, scene: Scene, n: int, clearance: float, tries: int) 
 
     Rejection sampling with a fixed number of tries per point (static shapes); returns (points,
     ok (n,) bool) where ok is False for a point that found no free spot (it then gets the first try).
-    The candidates form one flat (n * tries,) vector per copy ((n, tries) = (6, 8) ran ~4x slower
-    per point). Unrolling them as scalars per copy, as the per-step waypoint renewal once did, was
-    no faster (train-crowded, 4096 copies: 24.2 vs 25.6 ms per step, best of 5) and compiled ~10 s
-    slower (docs/performance.md).
+    The candidates form one flat (n * tries,) vector per copy: an (n, tries) array ran slower, and
+    unrolling them as scalars ran no faster and compiled slower (docs/performance.md).
     """
     lo, hi = scene.bounds[:2] + clearance, scene.bounds[2:] - clearance
     u = fastrand.uniform(key, (2, n * tries))
