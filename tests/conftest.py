@@ -111,3 +111,18 @@ jax.config.update("jax_compilation_cache_dir",
                   _os.environ.get("OTD3_TEST_JAX_CACHE", _os.path.join(_tempfile.gettempdir(), "otd3_jax_test_cache")))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+# Test files that share the training program of test_learner_train.SHARED run on one worker, so that
+# JAX's cache compiles it once (run with `--dist loadgroup`); every other file is a group of its own,
+# as `--dist loadfile` would make it, so that its module fixtures are built once.
+SHARED_PROGRAM_FILES = ("test_learner_train.py", "test_resume.py", "test_python_api.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    import pytest
+
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            name = item.path.name
+            item.add_marker(pytest.mark.xdist_group("shared-training" if name in SHARED_PROGRAM_FILES else name))

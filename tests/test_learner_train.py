@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from otd3_jax.learner import buffer as B
+from otd3_jax.learner import run as R
 from otd3_jax.learner import train as T
 from otd3_jax.learner.config import parse_overrides
 from otd3_jax.learner.run import NonFiniteError, latest_checkpoint, run
@@ -31,10 +32,25 @@ def tiny(*extra: str):
     return parse_overrides([*TINY, *extra])
 
 
+# The one training program (init, chunk, evaluation) of the default suite's runs here, in test_resume and
+# in test_python_api: conftest puts those files on one worker and JAX's cache compiles it once. 8-action
+# episodes time out within a chunk; learning starts at the end of chunk 1. Its users add only keys that
+# leave the programs as they are (those a resume may change, and where a run lives).
+SHARED = ("algo=td3", "env.episode_time=2.0", "learning_starts=320")
+
+
+def shared(*run_keys: str):
+    from otd3_jax.learner.run import RESUME_OVERRIDES
+
+    for kv in run_keys:
+        assert kv.split("=")[0] in (*RESUME_OVERRIDES, "run_dir", "resume"), f"{kv} would compile its own program"
+    return tiny(*SHARED, *run_keys)
+
+
 def _filled(tr, steps: int = 2):
     """A TrainState after `steps` chunks (the buffer holds real transitions)."""
     ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
-    chunk = jax.jit(tr.chunk)
+    chunk = jax.jit(tr.chunk, donate_argnums=0)  # As `run` jits it: the same program, served by JAX's cache.
     for _ in range(steps):
         ts, _ = chunk(ts)
     return ts
@@ -65,7 +81,7 @@ def test_delayed_actor_and_target_updates(td3_trainer):
 
 
 def test_time_outs_are_stored_as_non_terminal():
-    tr = T.make_trainer(tiny("algo=td3", "learning_starts=100000", "env.episode_time=2.0"))  # 8 actions.
+    tr = T.make_trainer(shared())  # 8-action episodes.
     ts = _filled(tr, steps=2)
     buf = ts.buffer
     written = int(buf.col)
@@ -134,12 +150,26 @@ def test_resume_continues_exactly(tmp_path):
     assert [r["chunk"] for r in rows] == [0, 1, 2, 3]
 
 
-def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path, capsys):
-    # Learning starts in chunk 1; a huge reward scale overflows the critic loss to inf/NaN there.
-    cfg = tiny("algo=td3", "learning_starts=320", "learner.reward_scale=1e30", "checkpoint_every=1",
-               "eval_every=0", "total_steps=640", f"run_dir={tmp_path}")
+def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
+    # A NaN in the target critic, as an overflowing loss leaves one, reaches the critic loss at the first
+    # update, at the end of chunk 1; chunk 0 is checkpointed before. Put there after `init`, outside the
+    # compiled programs, so that the run is the shared one.
+    jitted = R._jitted
+
+    def poisoned(*args, **kwargs):
+        init, chunk, evaluate = jitted(*args, **kwargs)
+
+        def init_nan(keys):
+            ts = init(keys)
+            nan = jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), ts.target["critic"])
+            return ts.replace(target={**ts.target, "critic": nan})
+
+        return init_nan, chunk, evaluate
+
+    monkeypatch.setattr(R, "_jitted", poisoned)
+    cfg = shared("checkpoint_every=1", "eval_every=0", "total_steps=640", f"run_dir={tmp_path}")
     msgs = []
-    with pytest.raises(NonFiniteError):
+    with pytest.raises(NonFiniteError, match="chunk 1"):
         run(cfg, log=msgs.append)
     mark = latest_checkpoint(str(tmp_path))
     assert mark is not None and mark["chunk"] == 0

@@ -21,6 +21,10 @@ def _buffer(columns: int, steps: list[tuple[float, bool, bool]]) -> B.Buffer:
     return buf
 
 
+COLLECT = ("env.path_hint=true", "her.strategy=none", "learner.demo=hint", "learner.demo_weight=1",
+           "learner.demo_label=collect")  # Hint labels collected with each transition.
+
+
 def _nstep(buf, cols, n, gamma=0.5, override=None):
     steps = B.gather_steps(buf, jnp.zeros(len(cols), jnp.int32), jnp.asarray(cols), n)
     steps = override_transitions(steps, override, 1.0)
@@ -148,15 +152,14 @@ def test_the_dwa_demonstrator_is_the_dwa_baseline_on_each_observation():
         parse_overrides(["learner.demo=dwa", "env.action_mode=unicycle"])
 
 
-def test_collected_demo_labels_are_stored_beside_the_action_and_serve_the_actor_loss():
-    """learner.demo_label=collect: every stored transition holds [action | demo(obs)], and the actor loss on
-    the stored labels equals the one that labels the sampled observations at update time."""
+@pytest.mark.slow  # Default-suite budget (issue 17): a path-hint training program of its own; -m slow runs it.
+def test_collected_demo_labels_are_stored_beside_the_action():
+    """learner.demo_label=collect: every stored transition holds [action | demo(obs)]."""
     from otd3_jax.learner import networks
     from otd3_jax.learner import train as T
     from tests.test_learner_train import _filled, tiny
 
-    tr = T.make_trainer(tiny("env.path_hint=true", "her.strategy=none", "learner.demo=hint", "learner.demo_weight=1",
-                             "learner.demo_label=collect", "learning_starts=100000"))
+    tr = T.make_trainer(tiny(*COLLECT, "learning_starts=100000"))
     ts = _filled(tr, 1)
     v = B.view(ts.buffer)
     written = np.asarray(v["episode"]) >= 0
@@ -167,12 +170,25 @@ def test_collected_demo_labels_are_stored_beside_the_action_and_serve_the_actor_
     np.testing.assert_allclose(labels, np.asarray(demo(jnp.asarray(obs))), atol=1e-6)
     assert np.abs(labels).max() > 0.5  # Real labels, not the zero fill.
 
+
+def test_stored_demo_labels_give_the_actor_loss_of_labels_made_at_update_time():
+    """The actor loss on a batch's stored labels (demo_label=collect) equals the one that labels the sampled
+    observations at update time; the settings that cannot collect labels are refused."""
+    from otd3_jax.learner import networks
+    from otd3_jax.learner import train as T
+    from tests.test_learner_train import tiny
+
+    env = T.make_trainer(tiny(*COLLECT)).env  # Built, nothing compiled.
+    A = env.action_size
+    o = jax.random.uniform(jax.random.PRNGKey(0), (24, env.observation_size), minval=-1.0, maxval=1.0)
+    demo = networks.demonstrator("hint", env)
+    labels = demo(o)
+    assert float(jnp.abs(labels).max()) > 0.5
     actor, critic = networks.Actor((32, 32), A), networks.TwinCritic((32, 32))
-    o = jnp.asarray(obs[:24])
     pa, pc = actor.init(jax.random.PRNGKey(1), o), critic.init(jax.random.PRNGKey(2), o, jnp.zeros((24, A)))
     _, actor_loss = L.make_td3_losses(actor, critic, 0.99, 0.2, 0.5, demo, demo_rows=16)
     now = actor_loss(pa, pc, {"obs": o}, 1.0)[0]
-    stored = actor_loss(pa, pc, {"obs": o, "demo": jnp.asarray(labels[:24])}, 1.0)[0]
+    stored = actor_loss(pa, pc, {"obs": o, "demo": labels}, 1.0)[0]
     assert float(stored) == pytest.approx(float(now), rel=1e-6)
     for bad, word in [(["learner.demo_label=later"], "one of"),
                       (["learner.demo_label=collect", "her.strategy=final"], "relabelled goal")]:

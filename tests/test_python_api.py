@@ -11,7 +11,7 @@ import pytest
 
 from otd3_jax.learner import train as T
 from otd3_jax.learner.run import load_policy, run
-from test_learner_train import PointEnv, tiny
+from test_learner_train import PointEnv, shared, tiny
 
 # 16 updates per step: with the default 2 (600 updates in all), 4 of 4 seeds ended below the untrained
 # policy (about -1.1 against -0.7); with 16, every one reached about -0.14.
@@ -28,7 +28,7 @@ def _eval_rows(run_dir: str) -> list[dict]:
 def test_progress_fn_gets_every_evaluation_row(tmp_path):
     """Our env, 4 chunks evaluated every 2: two calls, each with that evaluation's metrics.jsonl row."""
     calls = []
-    cfg = tiny("algo=td3", "total_steps=640", "eval_every=2", f"run_dir={tmp_path / 'run'}")
+    cfg = shared("total_steps=640", "eval_every=2", f"run_dir={tmp_path / 'run'}")
     out = run(cfg, log=lambda *_: None, progress_fn=lambda step, m: calls.append((step, m)))
     rows = _eval_rows(out["run_dir"])
     assert len(rows) == len(calls) == 2

@@ -4,27 +4,21 @@ refusing what would change training before anything compiles, and writing nothin
 import json
 import os
 import shutil
-import tempfile
 
 import jax
 import numpy as np
 import pytest
 
+import test_learner_train as learner_train
 from conftest import CompileCounter, trees_bitwise_equal
 from experiments import train as train_cli
 from otd3_jax.learner import run as R
 from otd3_jax.learner import train as T
 from otd3_jax.learner.config import parse_overrides
 
-OPEN = os.path.join(tempfile.mkdtemp(prefix="otd3_resume_"), "open.yaml")
-with open(OPEN, "w") as _f:
-    _f.write("arena: [5.0, 5.0]\n")
-
-TINY = [f"scenario={OPEN}", "algo=td3", "num_envs=8", "chunk_steps=5", "env.num_beams=36", "env.obs_bins=12",
-        "learner.hidden=[16]", "learner.batch_size=32", "buffer_size=512", "learning_starts=40", "eval_envs=4",
-        "eval_steps=10", "eval_every=0", "checkpoint_every=2", "checkpoint_buffer=true", "progress=false",
-        "curriculum.enabled=false"]
-CHUNK = 8 * 5  # Transitions per chunk.
+# The default suite's shared training program (test_learner_train.SHARED); only run-level keys added.
+TINY = [*learner_train.TINY, *learner_train.SHARED, "eval_every=0", "checkpoint_every=2", "checkpoint_buffer=true"]
+CHUNK = 16 * 10  # Transitions per chunk (num_envs x chunk_steps).
 PRETRAINED = os.path.join(os.path.dirname(__file__), "..", "pretrained", "otd3")
 
 
@@ -144,7 +138,7 @@ def test_plain_resume_continues_to_the_runs_own_total_steps(finished, tmp_path, 
     with monkeypatch.context() as m:
         m.setattr(R, "run", lambda cfg, log=print: seen.append(cfg))
         assert train_cli.main([f"resume={d}"]) == 0
-    assert (seen[0].total_steps, seen[0].num_envs, list(seen[0].learner.hidden)) == (4 * CHUNK, 8, [16])
+    assert (seen[0].total_steps, seen[0].num_envs, list(seen[0].learner.hidden)) == (4 * CHUNK, 16, [32, 32])
     config = read(os.path.join(d, "config.yaml"))
     with LoweredChunks() as lowered:
         assert train_cli.main([f"resume={d}"]) == 0  # For real: chunks 2 and 3, and the same policy.
@@ -181,21 +175,23 @@ def test_resume_applies_safe_overrides_and_refuses_the_rest_before_compiling(fin
     before = snapshot(d)
     with CompileCounter() as compiles:
         with pytest.raises(ValueError, match="num_envs"):
-            R.run(tiny(f"total_steps={4 * CHUNK}", "num_envs=16", f"resume={d}"), log=quiet)
+            R.run(tiny(f"total_steps={4 * CHUNK}", "num_envs=8", f"resume={d}"), log=quiet)
         assert train_cli.main([f"resume={d}", "algo=dqn", "learner.actor_lr=0.1", "eval_steps=12"]) == 2
     err = capsys.readouterr().err
     refused = err.split("allowed")[0]  # The message names the refused keys, then the allowed ones.
     assert err.startswith("error:") and "algo" in refused and "learner.actor_lr" in refused, err
     assert "eval_steps" not in refused, err
     assert compiles.count == 0 and snapshot(d) == before
-    assert train_cli.main([f"resume={d}", "eval_steps=12", f"total_steps={5 * CHUNK}"]) == 0
+    # Allowed keys that leave the programs as they are: the resumed run is the shared program.
+    assert train_cli.main([f"resume={d}", "eval_every=1", f"total_steps={5 * CHUNK}"]) == 0
     cfg = R.policy_config(d)
-    assert (cfg.eval_steps, cfg.total_steps) == (12, 5 * CHUNK)
+    assert (cfg.eval_every, cfg.total_steps) == (1, 5 * CHUNK)
     saved = read(os.path.join(d, "config.yaml")).decode()
-    assert "eval_steps: 12" in saved and f"total_steps: {5 * CHUNK}" in saved
+    assert "eval_every: 1" in saved and f"total_steps: {5 * CHUNK}" in saved
     record = [json.loads(line) for line in open(os.path.join(d, "resumes.jsonl"))][-1]
-    assert record["changed"] == {"eval_steps": [10, 12], "total_steps": [4 * CHUNK, 5 * CHUNK]}
+    assert record["changed"] == {"eval_every": [0, 1], "total_steps": [4 * CHUNK, 5 * CHUNK]}
     assert [r["chunk"] for r in rows(d)] == [0, 1, 2, 3, 4]
+    assert all("eval/success_rate" in r for r in rows(d)[2:])  # Evaluated after every resumed chunk.
 
 
 @pytest.mark.slow  # Default-suite budget (issue 17): a run of its own; -m slow runs it.
