@@ -121,11 +121,14 @@ def materialize(fn, probe: jax.Array):
 # The queries below loop over objects in Python (unrolled at trace time) instead of broadcasting
 # (points, objects, 2) arrays: each object contributes a few elementwise ops on arrays shaped like
 # the query points, which XLA fuses into one vectorised loop. Broadcasting with a minor axis of 2 or
-# 4 was measured ~40x slower on CPU.
+# 4 was measured ~40x slower on CPU. A single point is the exception (`_min_over_objects`): there the
+# objects go along one vector axis, component arrays apart, so an env step is not a few thousand
+# scalar operations per query (docs/performance.md).
 
 
 def point_segment_distance(px: jax.Array, py: jax.Array, seg: jax.Array) -> jax.Array:
-    """Distance from points (px, py) (any equal shapes) to one segment seg (4,)."""
+    """Distance from points (px, py) (any equal shapes) to one segment seg (4,), or to segments
+    seg (4, n) broadcast against the points' last axis."""
     ax, ay, bx, by = seg[0], seg[1], seg[2], seg[3]
     ex, ey = bx - ax, by - ay
     inv = 1.0 / jnp.maximum(ex * ex + ey * ey, 1e-12)
@@ -151,6 +154,36 @@ def static_clearance_xy(scene: Scene, px: jax.Array, py: jax.Array, fence: bool 
     return materialize(lambda: _static_clearance_xy(scene, px, py), px) if fence else _static_clearance_xy(scene, px, py)
 
 
+def _circle_distance(px: jax.Array, py: jax.Array, c: jax.Array) -> jax.Array:
+    """Signed distance to the rim of disc c (3,) = (cx, cy, r), or of discs c (3, n) (as above)."""
+    return jnp.sqrt((px - c[0]) ** 2 + (py - c[1]) ** 2) - c[2]
+
+
+def _box_interior(px: jax.Array, py: jax.Array, b: jax.Array) -> jax.Array:
+    """Minus the depth inside box b (4,) = (cx, cy, w, h), or boxes b (4, n); FAR outside (its edges
+    are segments)."""
+    depth = jnp.minimum(0.5 * b[2] - jnp.abs(px - b[0]), 0.5 * b[3] - jnp.abs(py - b[1]))
+    return jnp.where(depth > 0.0, -depth, FAR)
+
+
+def _min_over_objects(best: jax.Array, fn, objects: jax.Array, mask: jax.Array, px: jax.Array,
+                      py: jax.Array) -> jax.Array:
+    """min(best, fn(px, py, object)) over the objects (n, k) where mask (n,) holds. (shape of px)
+
+    Unrolled over the objects, except for a single query point: then one vector over the objects,
+    which compiles ~30-40 % faster and runs as fast or, with per-copy scenes (procgen), ~2.5x faster
+    (docs/performance.md). Either way the same distances, bit for bit.
+    """
+    if objects.shape[0] == 0:
+        return best
+    if px.size == 1:
+        d = jnp.where(mask, fn(px[..., None], py[..., None], objects.T), FAR)
+        return jnp.minimum(best, jnp.min(d, axis=-1))
+    for j in range(objects.shape[0]):
+        best = jnp.minimum(best, jnp.where(mask[j], fn(px, py, objects[j]), FAR))
+    return best
+
+
 # The two queries below are jitted so that a step traces each once per shape: an env step calls
 # them dozens of times (each pedestrian at each substep, every candidate), and re-tracing the
 # unrolled loop at every call was most of its trace time (train-crowded, vmap over 256 copies:
@@ -165,18 +198,9 @@ def _static_clearance_xy(scene: Scene, px: jax.Array, py: jax.Array) -> jax.Arra
         for j, gap in enumerate((py - b[1], b[2] - px, b[3] - py, px - b[0])):  # bottom, right, top, left.
             best = jnp.minimum(best, jnp.where(m[j], gap, FAR))
         first = 4
-    for j in range(first, scene.segments.shape[0]):
-        d = point_segment_distance(px, py, scene.segments[j])
-        best = jnp.minimum(best, jnp.where(scene.segment_mask[j], d, FAR))
-    for j in range(scene.circles.shape[0]):
-        cx, cy, r = scene.circles[j, 0], scene.circles[j, 1], scene.circles[j, 2]
-        d = jnp.sqrt((px - cx) ** 2 + (py - cy) ** 2) - r
-        best = jnp.minimum(best, jnp.where(scene.circle_mask[j], d, FAR))
-    for j in range(scene.boxes.shape[0]):  # Box edges are segments above; here only the interior.
-        depth = jnp.minimum(0.5 * scene.boxes[j, 2] - jnp.abs(px - scene.boxes[j, 0]),
-                            0.5 * scene.boxes[j, 3] - jnp.abs(py - scene.boxes[j, 1]))
-        best = jnp.minimum(best, jnp.where(scene.box_mask[j] & (depth > 0.0), -depth, FAR))
-    return best
+    best = _min_over_objects(best, point_segment_distance, scene.segments[first:], scene.segment_mask[first:], px, py)
+    best = _min_over_objects(best, _circle_distance, scene.circles, scene.circle_mask, px, py)
+    return _min_over_objects(best, _box_interior, scene.boxes, scene.box_mask, px, py)
 
 
 def ped_clearance(peds: Pedestrians, p: jax.Array, ped_radius: float) -> jax.Array:
