@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import jax
 import numpy as np
+import pytest
 
 
 def np_segment_distance(p: np.ndarray, segs: np.ndarray) -> np.ndarray:
@@ -120,8 +121,6 @@ SHARED_PROGRAM_FILES = ("test_learner_train.py", "test_resume.py", "test_python_
 
 
 def pytest_collection_modifyitems(config, items):
-    import pytest
-
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             name = item.path.name

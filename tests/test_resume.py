@@ -210,6 +210,20 @@ def test_resume_without_the_buffer_warns(finished, tmp_path):
     assert record["buffer_restored"] is False and "buffer" in record["warnings"][0]
 
 
+@pytest.mark.slow  # Default-suite budget (issue 17): an evaluation program of its own; -m slow runs it.
+def test_resume_with_another_evaluation_length_trains_the_same(finished, tmp_path):
+    """eval_steps changes only the evaluation program: the resumed run compiles that one and trains as the
+    uninterrupted run did."""
+    d = killed_copy(finished[0], tmp_path / "run")
+    assert train_cli.main([f"resume={d}", "eval_steps=12"]) == 0
+    assert R.policy_config(d).eval_steps == 12
+    record = [json.loads(line) for line in open(os.path.join(d, "resumes.jsonl"))][-1]
+    assert record["changed"] == {"eval_steps": [10, 12]}
+    params, _, _ = R.load_policy(d)
+    assert trees_bitwise_equal(params["actor"], finished[1]["actor"])
+    assert "eval/success_rate" in rows(d)[-1]
+
+
 def test_resume_of_a_policy_folder_fails_before_writing(tmp_path, monkeypatch, capsys):
     d = shutil.copytree(PRETRAINED, tmp_path / "otd3")
     before = snapshot(d)
