@@ -120,6 +120,7 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 SHARED_PROGRAM_FILES = ("test_learner_train.py", "test_resume.py", "test_python_api.py")
 
 
+@pytest.hookimpl(tryfirst=True)  # Before pytest-xdist reads the groups (older versions read them in this hook).
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
