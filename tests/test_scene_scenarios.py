@@ -46,6 +46,31 @@ def test_static_clearance_arena_walls_fast_path():
     assert float(static_clearance(sc.replace(arena_walls=True), jnp.array([8.5, 3.0]))) < 0.0  # Outside.
 
 
+def test_single_point_query_equals_the_unrolled_one_bit_for_bit():
+    """A one-point query takes the objects along a vector (scene._min_over_objects): the same distances as the
+    many-point (unrolled) form, bit for bit, masked objects included; under vmap (per-copy scenes, as procgen
+    has them) and under grad (the social force differentiates it)."""
+    from otd3_jax.env.scene import _static_clearance_xy
+
+    walls = arena_walls(8.0, 6.0) + [(2.0, 1.0, 2.0, 5.0), (5.0, 5.0, 7.0, 4.0)]
+    sc = make_scene(circles=[(6.0, 1.5, 0.4), (1.0, 1.0, 0.3)], segments=walls, boxes=[(4.0, 4.0, 1.0, 0.5)],
+                    bounds=(0.0, 0.0, 8.0, 6.0), max_circles=3)
+    sc = sc.replace(segment_mask=sc.segment_mask.at[5].set(False), circle_mask=sc.circle_mask.at[1].set(False))
+    pts = jnp.asarray(np.random.default_rng(1).uniform([-0.5, -0.5], [8.5, 6.5], (300, 2)), jnp.float32)
+    for s in (sc, sc.replace(arena_walls=True)):
+        many = np.asarray(_static_clearance_xy(s, pts[:, 0], pts[:, 1]))
+        one = np.asarray(jax.vmap(lambda p: _static_clearance_xy(s, p[0], p[1]))(pts))
+        np.testing.assert_array_equal(one, many)
+        batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(pts),) + x.shape), s)  # A scene per copy.
+        one_each = jax.vmap(lambda c, p: _static_clearance_xy(c, p[0], p[1]))(batched, pts)
+        np.testing.assert_array_equal(np.asarray(one_each), many)
+    ref = np_static_clearance(pts, sc.segments, sc.segment_mask, sc.circles, sc.circle_mask, sc.boxes, sc.box_mask)
+    np.testing.assert_allclose(np.asarray(_static_clearance_xy(sc, pts[:, 0], pts[:, 1])), ref, atol=1e-5)
+    # Gradient at a point nearest the disc at (6, 1.5): the unit vector away from its centre.
+    g = jax.grad(lambda p: _static_clearance_xy(sc, p[0], p[1]))(jnp.array([6.0, 2.3]))
+    np.testing.assert_allclose(np.asarray(g), [0.0, 1.0], atol=1e-6)
+
+
 def test_ped_clearance_and_bounds():
     peds = Pedestrians(pos=jnp.array([[1.0, 1.0], [3.0, 1.0], [0.0, 0.0]]), vel=jnp.zeros((3, 2)),
                        waypoint=jnp.zeros((3, 2)), pref_speed=jnp.zeros(3), timer=jnp.zeros(3),
