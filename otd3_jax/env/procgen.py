@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from otd3_jax.env import fastrand
-from otd3_jax.env.scene import arena_walls, point_segment_distance
+from otd3_jax.env.scene import FAR, _min_over_objects, arena_walls, point_segment_distance
 from otd3_jax.env.types import PED_MODELS
 
 # Capacities of a layout: interior wall segments (2 per wall with a door, 1 stub), discs, boxes, pedestrians.
@@ -80,10 +80,7 @@ def _wall_with_door(vertical, at, lo, hi, door_c, door_w) -> jax.Array:
 
 def _clearance(px, py, segs, mask) -> jax.Array:
     """Distance from points (...) to the masked segments (n, 4)."""
-    best = jnp.full(jnp.shape(px), 1e6, jnp.float32)
-    for j in range(segs.shape[0]):
-        best = jnp.minimum(best, jnp.where(mask[j], point_segment_distance(px, py, segs[j]), 1e6))
-    return best
+    return _min_over_objects(jnp.full(jnp.shape(px), FAR, jnp.float32), point_segment_distance, segs, mask, px, py)
 
 
 def generate(seed: jax.Array, bounds: jax.Array) -> dict:
