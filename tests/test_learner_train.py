@@ -40,10 +40,8 @@ SHARED = ("algo=td3", "env.episode_time=2.0", "learning_starts=320")
 
 
 def shared(*run_keys: str):
-    from otd3_jax.learner.run import RESUME_OVERRIDES
-
     for kv in run_keys:
-        assert kv.split("=")[0] in (*RESUME_OVERRIDES, "run_dir", "resume"), f"{kv} would compile its own program"
+        assert kv.split("=")[0] in (*R.RESUME_OVERRIDES, *R._PLACE_KEYS), f"{kv} would compile its own program"
     return tiny(*SHARED, *run_keys)
 
 
