@@ -10,10 +10,12 @@ lives in `brax.envs.base.State`. Vectorise with `env.step_batch` (= `jax.vmap(en
 - `state.info["last_obs"]`: the observation *before* the auto-reset (the true next observation of
   the transition); equal to `state.obs` when the episode did not end. On a collision its lidar part
   is the previous step's scan (the transition is terminal, so it never feeds a bootstrap).
-- `state.info["overridden"]`: 1 when the safety filter replaced the action by zero velocity.
+- `state.info["overridden"]`: 1 when the safety filter replaced the action (by zero velocity, or with
+  "evade" by another candidate twist).
 - `state.info["d0"]`, `state.info["start"]`: the episode's initial straight-line goal distance and position.
 - `state.metrics`: per-step counts `goals`, `static_collisions`, `ped_collisions`, `timeouts`,
-  `overrides`, `episodes` (each 0 or 1 for one copy).
+  `overrides`, `unsafe_kept` ("evade": the policy's own unsafe twist was executed as the best
+  candidate there was), `episodes` (each 0 or 1 for one copy).
 - `step` updates `info` and `metrics` rather than rebuilding them (`merge_step`): keys a wrapper
   added (brax's training wrappers: `steps`, `episode_metrics`, `first_obs`, ...) are kept, so brax's
   own trainers run on this env (docs/brax.md).
@@ -48,7 +50,7 @@ from otd3_jax.env.scene import (FAR, inside_bounds, materialize, ped_clearance, 
 from otd3_jax.env.types import EnvParams, EnvState, RewardCoefs, ScenarioData, Scene
 
 EVADE_DIRECTIONS = 8  # Candidate escape translations of the "evade" safety fallback.
-METRIC_KEYS = ("goals", "static_collisions", "ped_collisions", "timeouts", "overrides", "episodes")
+METRIC_KEYS = ("goals", "static_collisions", "ped_collisions", "timeouts", "overrides", "unsafe_kept", "episodes")
 
 
 def sample_goal(key: jax.Array, scene: Scene, position: jax.Array, params: EnvParams) -> jax.Array:
@@ -222,9 +224,9 @@ class NavEnv(Env):
 
         # EXECUTE: the twist the wheels can really give (D1).
         body, wheels = kinematics.execute(action, p)
-        overridden = jnp.zeros((), bool)
+        overridden = unsafe_kept = jnp.zeros((), bool)
         if p.safety_filter:
-            body, wheels, overridden = self.safety_filter(es, body, wheels)
+            body, wheels, overridden, unsafe_kept = self._filter(es, body, wheels)
 
         # SUBSTEPS: robot and pedestrians move; collisions checked at every substep (D2).
         sub_dt = p.dt / p.substeps
@@ -256,7 +258,8 @@ class NavEnv(Env):
         timeout = (t >= p.episode_steps) & ~collided & ~arrived
         stepped = es.replace(pose=pose, twist=twist, wheel_speeds=wheels, t=t, collided=collided, peds=peds, key=key)
         return dict(stepped=stepped, hit_static=hit_static, hit_ped=hit_ped, collided=collided, arrived=arrived,
-                    timeout=timeout, done=collided | arrived | timeout, overridden=overridden, k_noise=k_noise,
+                    timeout=timeout, done=collided | arrived | timeout, overridden=overridden,
+                    unsafe_kept=unsafe_kept, k_noise=k_noise,
                     k_goal=k_goal, k_respawn=k_respawn)
 
     def _after_episode(self, adv: dict) -> EnvState:
@@ -328,7 +331,7 @@ class NavEnv(Env):
         fl = lambda x: x.astype(jnp.float32)  # noqa: E731
         metrics = dict(goals=fl(adv["arrived"]), static_collisions=fl(adv["hit_static"]),
                        ped_collisions=fl(adv["hit_ped"]), timeouts=fl(adv["timeout"]),
-                       overrides=fl(adv["overridden"]), episodes=fl(done))
+                       overrides=fl(adv["overridden"]), unsafe_kept=fl(adv["unsafe_kept"]), episodes=fl(done))
         info = dict(truncation=fl(adv["timeout"]), last_obs=last_obs, overridden=fl(adv["overridden"]),
                     d0=self._straight_d0(nxt), start=nxt.start)
         return State(pipeline_state=nxt, obs=last_obs, reward=r.astype(jnp.float32), done=fl(done),
@@ -376,6 +379,11 @@ class NavEnv(Env):
         when none is. With a horizon of 1 the policy's own unsafe twist never qualifies. A stopped
         robot is still walked into by pedestrians that do not see it (most eval-3 failures).
         """
+        return self._filter(es, body, wheels)[:3]
+
+    def _filter(self, es: EnvState, body: jax.Array, wheels: jax.Array
+                ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """`safety_filter` and a fourth flag (): the policy's twist was unsafe, and kept as the best candidate."""
         p = self.params
         zero = jnp.zeros(3, jnp.float32)
         if p.safety_fallback == "stop":
@@ -388,7 +396,7 @@ class NavEnv(Env):
         free, steps, clear = self._predicted_clearance(es, jnp.stack([b for b, _ in candidates]))
         safe = free[0] & (steps[0] == p.safety_horizon)
         if p.safety_fallback == "stop":
-            return jnp.where(safe, body, 0.0), jnp.where(safe, wheels, 0.0), ~safe
+            return jnp.where(safe, body, 0.0), jnp.where(safe, wheels, 0.0), ~safe, jnp.zeros((), bool)
         best_s, best_c, best_b, best_w, kept = jnp.int32(0), jnp.float32(-FAR), zero, zero, jnp.zeros((), bool)
         # The policy's own twist first (kept on ties); with a horizon of 1 it never qualifies.
         for i, (b, w) in enumerate(candidates):
@@ -397,7 +405,7 @@ class NavEnv(Env):
             best_s, best_c = jnp.where(better, s, best_s), jnp.where(better, c, best_c)
             best_b, best_w = jnp.where(better, b, best_b), jnp.where(better, w, best_w)
             kept = jnp.where(better, i == 0, kept)  # The policy's own twist is the best there is.
-        return jnp.where(safe, body, best_b), jnp.where(safe, wheels, best_w), ~safe & ~kept
+        return jnp.where(safe, body, best_b), jnp.where(safe, wheels, best_w), ~safe & ~kept, ~safe & kept
 
     def _respawn(self, seed: jax.Array, scenario: ScenarioData, coefs: RewardCoefs, scan: bool = True,
                  key: jax.Array | None = None) -> EnvState:
