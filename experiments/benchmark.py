@@ -4,19 +4,25 @@
     python -m experiments.benchmark run_dir=pretrained/otd3-path-ahead split=test
     python -m experiments.benchmark run_dir=pretrained/otd3-path-ahead split=test policy=hint
     python -m experiments.benchmark run_dir=pretrained/otd3-path-ahead split=dev policy=dwa
+    python -m experiments.benchmark run_dir=pretrained/otd3-plus split=test filter=off    # the network alone
 
 Keys: run_dir (a run directory or a policy folder), split (dev | test, see `otd3_jax.splits`),
 policy (trained, or hint: the planner alone, driving at the path hint's waypoint under the run's env
 options; or dwa: the dynamic-window local planner `otd3_jax.dwa`, under the same options, heading for
-the hint's waypoint when the run has the hint, docs/baselines.md), targets and copies (per fixed
+the hint's waypoint when the run has the hint, docs/baselines.md), filter (on: the run's env options,
+its safety filter included; off: env.safety_filter=false, the policy's own actions executed
+unfiltered), targets and copies (per fixed
 scenario and evaluation seed: 100 and 16), list_targets
 (targets per layout of a layout list and evaluation seed: 25), out_dir (default
-eval/<policy folder>/benchmark-<split>[-hint|-dwa]).
+eval/<policy folder>/benchmark-<split>[-hint|-dwa][-filter-off]).
 
 dev: evaluation seed 0 on eval-1/2/3 and the 32 procgen-dev layouts — for choosing.
 test: three held-out evaluation seeds on eval-1/2/3 and the 64 procgen-test layouts — for reporting.
-Writes <out_dir>/table.md, table.csv (a row per scenario, mean ± 95 % interval over training seeds,
-else over copies), summary.json and distributions.png (per-attempt crowd metrics, box plots per
+Writes <out_dir>/table.md, table.csv (a row per scenario: every metric pooled over the scenario's
+attempts, with a 95 % interval counting training seeds and episodes, docs/benchmark.md; the safety
+filter's override_rate and unsafe_kept_rate among them), summary.json (the rows, what the stack
+uses at run time, the counts), attempts.npz (every attempt's record: `python -m experiments.compare`
+pairs two benchmarks with it) and distributions.png (per-attempt crowd metrics, box plots per
 scenario, `figures.crowd_distributions`), and prints the table.
 """
 
@@ -35,6 +41,7 @@ class BenchmarkConfig:
     run_dir: str = ""
     split: str = "dev"
     policy: str = "trained"  # trained | hint | dwa
+    filter: str = "on"  # on (the run's env options) | off (env.safety_filter=false: the policy's actions unfiltered)
     targets: int = 100
     copies: int = 16
     list_targets: int = 25
@@ -52,6 +59,8 @@ def parse(argv: list[str]) -> BenchmarkConfig:
         raise ValueError(f"split={cfg.split!r} is invalid: must be one of {sorted(SPLITS)}")
     if cfg.policy not in ("trained", "hint", "dwa"):
         raise ValueError(f"policy={cfg.policy!r} is invalid: must be 'trained', 'hint' or 'dwa'")
+    if cfg.filter not in ("on", "off"):
+        raise ValueError(f"filter={cfg.filter!r} is invalid: must be 'on' or 'off'")
     for k in ("targets", "copies", "list_targets"):
         if getattr(cfg, k) < 1:
             raise ValueError(f"{k}={getattr(cfg, k)} is invalid: must be >= 1")
@@ -61,32 +70,45 @@ def parse(argv: list[str]) -> BenchmarkConfig:
 def default_out_dir(cfg: BenchmarkConfig) -> str:
     """eval/<policy folder>/benchmark-<split>[-hint|-dwa]: never inside the policy folder (pretrained/ stays clean)."""
     name = os.path.basename(os.path.normpath(cfg.run_dir))
-    return os.path.join("eval", name, f"benchmark-{cfg.split}" + ("" if cfg.policy == "trained" else f"-{cfg.policy}"))
+    return os.path.join("eval", name, f"benchmark-{cfg.split}" + ("" if cfg.policy == "trained" else f"-{cfg.policy}")
+                        + ("-filter-off" if cfg.filter == "off" else ""))
+
+
+LABELS = {"trained": "", "hint": " (planner alone)", "dwa": " (DWA)"}
 
 
 def run(cfg: BenchmarkConfig, log=print) -> dict:
     """Evaluate and write the tables; returns {scenario: {metric: (mean, half-width)}}."""
-    from experiments.evaluate import evaluate_policy
-    from otd3_jax.evaluate import summarize, write_tables
+    from experiments.evaluate import evaluate_split
+    from otd3_jax.evaluate import runtime_inputs, save_attempts, summarize, write_tables
+    from otd3_jax.learner.config import env_kwargs
     from otd3_jax.splits import SPLITS
 
     split = SPLITS[cfg.split]
-    res = evaluate_policy(cfg.run_dir, list(split.scenarios), cfg.targets, cfg.copies, seeds=split.seeds,
-                          scripted="" if cfg.policy == "trained" else cfg.policy, list_targets=cfg.list_targets, log=log)
-    tcfg, dt = res["_config"], res["_env"].params.dt
-    rows = {name: summarize(res[name], dt) for name in split.scenarios}
-    name = os.path.basename(os.path.normpath(cfg.run_dir)) + {"trained": "", "hint": " (planner alone)",
-                                                               "dwa": " (DWA)"}[cfg.policy]
-    units = f"{tcfg.num_seeds} training seeds" if tcfg.num_seeds > 1 and cfg.policy == "trained" else "copies"
+    res = evaluate_split(cfg.run_dir, cfg.split, cfg.targets, cfg.copies, log=log,
+                         env_overrides=("env.safety_filter=false",) if cfg.filter == "off" else (),
+                         scripted="" if cfg.policy == "trained" else cfg.policy, list_targets=cfg.list_targets)
+    tcfg, dt, clusters = res["_config"], res["_env"].params.dt, res["_clusters"]
+    rows = {name: summarize(res[name], dt, clusters[name]) for name in split.scenarios}
+    name = os.path.basename(os.path.normpath(cfg.run_dir)) + LABELS[cfg.policy] + (
+        ", filter off" if cfg.filter == "off" else "")
+    seeds = tcfg.num_seeds if cfg.policy == "trained" else 1
+    units = (f"{seeds} training seeds x episodes" if seeds > 1 else
+             "episodes (one training seed)" if cfg.policy == "trained" else "episodes (a script: no training seed)")
+    uses = runtime_inputs(tcfg.env, cfg.policy)
     title = (f"{name}, {cfg.split} split: evaluation seeds {list(split.seeds)}; eval-1/2/3 {cfg.copies} copies x "
              f"{cfg.targets} targets, layout lists one copy per layout x {cfg.list_targets} targets, per seed; "
-             f"mean ± 95% interval over {units}")
+             f"pooled over attempts, 95% interval over {units} (docs/benchmark.md); uses at run time: {uses}")
     out_dir = cfg.out_dir or default_out_dir(cfg)
     md = write_tables(rows, out_dir, title=title).replace("| policy |", "| scenario |", 1)
     with open(os.path.join(out_dir, "table.md"), "w") as f:
         f.write(md)
+    save_attempts(os.path.join(out_dir, "attempts.npz"), {n: res[n] for n in split.scenarios}, clusters)
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
-        json.dump({"run_dir": cfg.run_dir, "split": cfg.split, "policy": cfg.policy, "seeds": list(split.seeds),
+        json.dump({"run_dir": cfg.run_dir, "split": cfg.split, "policy": cfg.policy, "filter": cfg.filter,
+                   "seeds": list(split.seeds), "training_seeds": seeds, "targets": cfg.targets,
+                   "copies": cfg.copies, "list_targets": cfg.list_targets, "uses_at_run_time": uses,
+                   "env": {k: v for k, v in sorted(env_kwargs(tcfg).items()) if isinstance(v, (bool, int, float, str))},
                    "rows": {k: {m: list(v) for m, v in r.items()} for k, r in rows.items()}}, f, indent=1)
     from otd3_jax.figures import crowd_distributions
 

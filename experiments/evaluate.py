@@ -88,22 +88,52 @@ def scenarios_of(name: str) -> list[str]:
 def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies: int = 16, seed: int = 0,
                     log=print, env_overrides: tuple[str, ...] = (), scripted: bool | str = False,
                     seeds: tuple[int, ...] | None = None, list_targets: int = 25, progress: bool = True) -> dict:
+    """Run the protocol for the policy at `path` on each scenario (dev split and other scenarios only).
+
+    The test split's scenarios and evaluation seeds are refused (`splits.refuse_test`), before anything
+    loads or compiles: reported numbers come from `evaluate_split` (`experiments.benchmark split=test`).
+    See `_evaluate` for the arguments and what it returns.
+    """
+    from otd3_jax.splits import refuse_test
+
+    seeds = (seed,) if seeds is None else tuple(seeds)
+    refuse_test(scenarios=[("scenario", n) for n in scenarios], seeds=[("seed", s) for s in seeds])
+    return _evaluate(path, scenarios, targets, copies, seeds, log, env_overrides, scripted, list_targets, progress)
+
+
+def evaluate_split(path: str, split: str, targets: int = 100, copies: int = 16, log=print,
+                   env_overrides: tuple[str, ...] = (), scripted: bool | str = False, list_targets: int = 25,
+                   progress: bool = True) -> dict:
+    """The policy at `path` on a whole split of `otd3_jax.splits.SPLITS` (its scenarios and evaluation
+    seeds): the one way into the test split (`experiments.benchmark`). Returns as `_evaluate`."""
+    from otd3_jax.splits import SPLITS
+
+    sp = SPLITS[split]
+    return _evaluate(path, list(sp.scenarios), targets, copies, sp.seeds, log, env_overrides, scripted, list_targets,
+                     progress)
+
+
+def _evaluate(path: str, scenarios: list[str], targets: int, copies: int, seeds: tuple[int, ...], log,
+              env_overrides: tuple[str, ...], scripted: bool | str, list_targets: int, progress: bool) -> dict:
     """Run the protocol for the policy at `path` on each scenario.
 
     `env_overrides`: `env.<option>=<value>` pairs changing the env options the policy trained with.
     `scripted`: run a scripted policy under those env options instead of the trained policy (one unit):
     True or "hint" for `hint_follower`, "dwa" for the DWA baseline (`otd3_jax.dwa`).
-    `seeds`: evaluation seeds (default `(seed,)`); their copies are pooled. A layout list
+    `seeds`: evaluation seeds; their copies are pooled. A layout list
     (`procgen-dev`, `procgen-test`) runs one copy per layout for `list_targets` targets each.
     The fixed scenarios share one env; each layout list gets its own (its capacities are larger,
     and padding changes the draws: an env shared with a list would give eval-1/2/3 other samples).
 
     Returns {scenario: Attempts} with fields (copies, targets), or (seeds, copies, targets) for a
-    multi-seed run, plus "_config" (the run's TrainConfig) and "_env" (the env of the fixed scenarios,
-    else of the last list).
+    multi-seed run, plus "_config" (the run's TrainConfig), "_env" (the env of the fixed scenarios,
+    else of the last list) and "_clusters" ({scenario: (copies,) layout ids} for the layout lists,
+    whose pooled copies repeat each layout once per evaluation seed; None for the fixed scenarios,
+    whose copies are independent episodes).
     """
     import jax
     import jax.numpy as jnp
+    import numpy as np
     from tqdm import tqdm
 
     import otd3_jax.env
@@ -114,7 +144,6 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
 
     enable_compilation_cache()
     scripted = "hint" if scripted is True else (scripted or "")
-    seeds = (seed,) if seeds is None else tuple(seeds)
     cfg = trained_cfg = policy_config(path)
     if env_overrides:  # Checked before anything loads or compiles.
         cfg = validate(merge_overrides(cfg, list(env_overrides), what="env option"))
@@ -130,7 +159,7 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
     # Bad options fail here.
     envs = [otd3_jax.env.make(group[0], share_with=tuple(group), **env_kwargs(cfg)) for group in groups]
     params, _, trained = (None, None, None) if scripted else load_policy(path)
-    out: dict = {"_config": cfg, "_env": envs[0]}
+    out: dict = {"_config": cfg, "_env": envs[0], "_clusters": {}}
     bar = tqdm(total=len(scenarios), desc="evaluating", unit="scenario", disable=not progress, dynamic_ncols=True)
     say = bar.write if log is print else log  # Lines above the bar, not through it.
     for group, env in zip(groups, envs):
@@ -149,6 +178,8 @@ def evaluate_policy(path: str, scenarios: list[str], targets: int = 100, copies:
             keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
             runs = jax.device_get(jax.jit(protocol)(params, keys, data))  # (..., eval seeds, copies, targets)
             out[name] = Attempts(*(x.reshape(*x.shape[:-3], -1, x.shape[-1]) for x in runs))  # Pool the copies.
+            # Pooled copy i is copy i % n_copies of evaluation seed i // n_copies.
+            out["_clusters"][name] = np.arange(len(seeds) * n_copies) % n_copies if listed else None
             say(f"{name}: {n_copies} copies x {n_targets} targets x {len(seeds)} evaluation seed(s) "
                 f"in {time.perf_counter() - t0:.1f}s")
             bar.update(1)

@@ -12,10 +12,13 @@ CrowdNav and the social-navigation literature (`crowd_step`, definitions in docs
 taken with a pedestrian within DISCOMFORT_DIST (discomfort) or PERSONAL_SPACE (intrusion) of the
 robot, edge to edge; the attempt's smallest edge-to-edge distance; stalled actions (the robot moved
 less than STALL_SPEED · dt); and Σ|Δcourse|, the turning of the direction of travel (path
-irregularity = Σ|Δcourse| / path length). None of them changes an action or an outcome. `summarize`
-turns them into the table's metrics, each with a 95 % interval over independent units (training seeds
-when there are several, else env copies): a Student-t interval of the unit means; `attempt_values`
-gives the per-attempt values behind them (the figures' distributions).
+irregularity = Σ|Δcourse| / path length). None of them changes an action or an outcome. It also
+counts the actions the safety filter replaced and (with "evade") those whose unsafe twist it kept as
+the best candidate: every table states the filter's share beside the outcomes. `summarize` turns the
+record into the table's metrics, each pooled over the row's attempts with a 95 % interval that counts
+both training-seed and episode sampling (docs/benchmark.md); `paired_difference` compares two records
+of the same episodes; `attempt_values` gives the per-attempt values behind them (the figures'
+distributions).
 
     protocol = make_protocol(env, policy, targets=100, copies=16)
     attempts = protocol(params, jax.random.PRNGKey(0), env.scenario)   # jitted; vmap it over seeds
@@ -45,6 +48,10 @@ METRICS = (
     ("static_collision_rate", "static coll. %", "pct"),
     ("ped_collision_rate", "ped. coll. %", "pct"),
     ("timeout_rate", "time-out %", "pct"),
+    # The safety filter: shares of the actions of finished attempts (the network's own action executed
+    # on the rest; docs/method.md D12).
+    ("override_rate", "override_rate %", "pct"),
+    ("unsafe_kept_rate", "unsafe_kept_rate %", "pct"),
     ("time_to_goal_s", "time to goal s", "f2"),
     ("actions_per_goal", "actions / goal", "f1"),
     ("path_ratio", "path / straight", "f3"),
@@ -82,6 +89,9 @@ class Attempts(NamedTuple):
     min_ped_gap: jax.Array | None = None  # m, smallest edge-to-edge distance (inf: no pedestrian).
     stalled: jax.Array | None = None  # int32 actions that moved less than STALL_SPEED * dt.
     turning: jax.Array | None = None  # Σ |Δcourse|, rad, between consecutive moving actions.
+    # The safety filter's share (env metrics "overrides", "unsafe_kept"); None in records made before them.
+    overrides: jax.Array | None = None  # int32 actions the filter replaced by another twist.
+    unsafe_kept: jax.Array | None = None  # int32 actions whose unsafe twist the "evade" filter kept as the best.
 
 
 def _outcome(metrics: dict) -> jax.Array:
@@ -180,9 +190,10 @@ def protocol_rollout(env, policy: Callable, targets: int = 100, copies: int = 16
             st = jax.vmap(env.reset_with)(keys, scenario)
         else:
             st = jax.vmap(lambda k: env.reset_with(k, scenario))(keys)
-        # actions, path, |dv|, |dw|, wheel travel, discomfort, intrusions, stalled, turning, min gap.
-        acc = jnp.zeros((copies, 10), jnp.float32).at[:, 9].set(jnp.inf)
-        rec = Attempts(zi - 1, zi, zf, zf, zf, zf, zf, zi, zi, zf + jnp.inf, zi, zf)
+        # actions, path, |dv|, |dw|, wheel travel, discomfort, intrusions, stalled, turning, min gap,
+        # overrides, unsafe kept.
+        acc = jnp.zeros((copies, 12), jnp.float32).at[:, 9].set(jnp.inf)
+        rec = Attempts(zi - 1, zi, zf, zf, zf, zf, zf, zi, zi, zf + jnp.inf, zi, zf, zi, zi)
         prev_dir = jnp.zeros((copies, 2), jnp.float32)
         carry = (st, acc, prev_dir, rec, jnp.zeros(copies, jnp.int32), jnp.zeros((), jnp.int32),
                  jnp.zeros((), jnp.float32))
@@ -198,12 +209,13 @@ def protocol_rollout(env, policy: Callable, targets: int = 100, copies: int = 16
             gap, stalled, turn, prev_dir = crowd_step(st, nst, prev_dir, p)
             fl = lambda x: x.astype(jnp.float32)  # noqa: E731
             acc = acc + jnp.stack([jnp.ones_like(dv), step_len, dv, dw, wheel, fl(gap < DISCOMFORT_DIST),
-                                   fl(gap < PERSONAL_SPACE), fl(stalled), turn, jnp.zeros_like(dv)], -1)
+                                   fl(gap < PERSONAL_SPACE), fl(stalled), turn, jnp.zeros_like(dv),
+                                   nst.metrics["overrides"], nst.metrics["unsafe_kept"]], -1)
             acc = acc.at[:, 9].min(gap)
             ended = (nst.done > 0) & (idx < targets)
             rec = record(rec, idx, ended, (_outcome(nst.metrics), acc[:, 0], acc[:, 1], st.info["d0"],
                                            acc[:, 2], acc[:, 3], acc[:, 4], acc[:, 5], acc[:, 6], acc[:, 9],
-                                           acc[:, 7], acc[:, 8]))
+                                           acc[:, 7], acc[:, 8], acc[:, 10], acc[:, 11]))
             done = (nst.done > 0)[:, None]
             acc = jnp.where(done, jnp.zeros_like(acc).at[:, 9].set(jnp.inf), acc)
             prev_dir = jnp.where(done, 0.0, prev_dir)
@@ -216,7 +228,8 @@ def protocol_rollout(env, policy: Callable, targets: int = 100, copies: int = 16
 
 
 def attempt_rates(attempts: Attempts) -> dict[str, jax.Array]:
-    """Outcome rates () over all attempts, traceable (the in-training evaluation's).
+    """Outcome rates () over all attempts, traceable (the in-training evaluation's), and the safety
+    filter's override_rate and unsafe_kept_rate (shares of the finished attempts' actions).
 
     An attempt the step budget cut short (outcome -1) counts as a time-out, so a short budget
     understates success rather than overstating it; with the protocol's default budget every
@@ -226,6 +239,10 @@ def attempt_rates(attempts: Attempts) -> dict[str, jax.Array]:
     n = o.size
     rates = {f"{name}_rate": jnp.sum(o == i) / n for i, name in enumerate(OUTCOMES)}
     rates["timeout_rate"] = rates["timeout_rate"] + jnp.sum(o < 0) / n
+    if attempts.overrides is not None:  # Shares of the finished attempts' actions, as in the tables.
+        steps = jnp.maximum(jnp.sum(jnp.where(o >= 0, attempts.actions, 0)), 1)
+        rates["override_rate"] = jnp.sum(jnp.where(o >= 0, attempts.overrides, 0)) / steps
+        rates["unsafe_kept_rate"] = jnp.sum(jnp.where(o >= 0, attempts.unsafe_kept, 0)) / steps
     return rates
 
 
@@ -275,10 +292,37 @@ def scripted_policy(env, name: str) -> Callable:
     return hint_follower(env) if name == "hint" else make_dwa(env)
 
 
+def runtime_inputs(env_cfg, policy: str = "trained") -> str:
+    """What a stack reads at run time (docs/method.md D12-D13), for the "uses at run time" column.
+
+    Args:
+      env_cfg: the env options it runs under (`EnvConfig`: path_hint, safety_filter, safety_source).
+      policy: "trained" (the network), or a scripted policy of SCRIPTED.
+    """
+    used = ["lidar", "odometry"]
+    if env_cfg.path_hint or policy == "hint":
+        used.append("static map (path hint)")
+    if env_cfg.safety_filter:
+        if getattr(env_cfg, "safety_source", "oracle") == "scan":
+            used.append("scan history (scan filter)")
+        else:
+            used.append("true pedestrian state and static map (oracle filter)")
+    return ", ".join(used)
+
+
 # ---------------------------------------------------------------------------------- statistics
-_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
-         2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
-         2.045, 2.042)
+# Every interval of every table, and every paired comparison, comes from one computation
+# (docs/benchmark.md "Intervals"): each metric is a ratio of sums over attempts, pooled over every
+# attempt of a row; its sampling variance is that of the linearised ratio over the row's crossed
+# design, training seeds x episode clusters (a copy of a fixed scenario; a layout of a layout list,
+# its evaluation seeds pooled). Learned and scripted rows alike: a script has one "seed".
+
+
+def t_quantile(df: float, level: float = 0.95) -> float:
+    """Two-sided Student-t quantile (inf df: the normal's)."""
+    from scipy.stats import t
+
+    return float(t.ppf(0.5 + level / 2.0, df)) if math.isfinite(df) else float(t.ppf(0.5 + level / 2.0, 1e9))
 
 
 def t_interval(values: np.ndarray) -> tuple[float, float]:
@@ -289,8 +333,7 @@ def t_interval(values: np.ndarray) -> tuple[float, float]:
         return math.nan, math.nan
     if v.size == 1:
         return float(v[0]), math.nan
-    t = _T975[v.size - 2] if v.size - 1 <= len(_T975) else 1.960
-    return float(v.mean()), float(t * v.std(ddof=1) / math.sqrt(v.size))
+    return float(v.mean()), float(t_quantile(v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
 
 
 def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
@@ -299,45 +342,198 @@ def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
 
 
 def _host(a: Attempts) -> Attempts:
-    """Fields as numpy arrays (None kept: a record without the crowd measurements)."""
+    """Fields as numpy arrays (None kept: a record without the crowd or filter measurements)."""
     return Attempts(*(None if x is None else np.asarray(x) for x in a))
 
 
-def unit_metrics(a: Attempts, dt: float) -> dict[str, np.ndarray]:
-    """Every metric of `METRICS` for each unit; fields (units, attempts) -> {key: (units,)}.
+def unit_sums(a: Attempts, dt: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Every metric of `METRICS` as (numerator, denominator) sums per unit: fields (..., attempts) -> (...,).
 
-    Rates divide by finished attempts; time, actions, path ratio and energy use successful ones.
-    Crowd metrics (docs/metrics.md) use every finished attempt: discomfort, intrusion and stalled
-    rates are shares of their actions, stalled_s stalled seconds per attempt, path_irregularity
-    Σ|Δcourse| / Σ path length, min_ped_dist_m the mean of the attempts' smallest edge-to-edge
-    distance over attempts that had a pedestrian (NaN when none did).
+    A metric is numerator / denominator, for one unit or pooled over many. Rates divide by finished
+    attempts; time, actions, path ratio and energy use successful ones; the filter's and the crowd
+    metrics (docs/metrics.md) use every finished attempt: override_rate, unsafe_kept_rate, discomfort,
+    intrusion and stalled rates are shares of their actions, stalled_s stalled seconds per attempt,
+    path_irregularity Σ|Δcourse| / Σ path length, min_ped_dist_m the mean of the attempts' smallest
+    edge-to-edge distance over attempts that had a pedestrian. A record without a measurement gives
+    zero denominators (NaN metrics).
     """
     a = _host(a)
+    f = lambda x: np.asarray(x, np.float64).sum(-1)  # noqa: E731
     done = a.outcome >= 0
     ok = a.outcome == 0
-    n = done.sum(-1)
-    n_ok = ok.sum(-1)
-    out = {f"{name}_rate": _ratio((a.outcome == i).sum(-1), n) for i, name in
-           enumerate(("success", "static_collision", "ped_collision", "timeout"))}
-    out["time_to_goal_s"] = _ratio((a.actions * ok).sum(-1) * dt, n_ok)
-    out["actions_per_goal"] = _ratio((a.actions * ok).sum(-1), n_ok)
-    out["path_ratio"] = _ratio(np.where(ok, _ratio(a.path_length, a.distance), 0.0).sum(-1), n_ok)
-    steps = (a.actions * done).sum(-1)
-    out["smooth_dv"] = _ratio((a.abs_dv * done).sum(-1), steps)
-    out["smooth_dw"] = _ratio((a.abs_dw * done).sum(-1), steps)
-    out["energy_per_m"] = _ratio((a.wheel_travel * ok).sum(-1), (a.distance * ok).sum(-1))
-    nan = np.full(n.shape, np.nan)
+    n, n_ok, steps = f(done), f(ok), f(a.actions * done)
+    out = {f"{name}_rate": (f(a.outcome == i), n) for i, name in enumerate(OUTCOMES)}
+    out["time_to_goal_s"] = (f(a.actions * ok) * dt, n_ok)
+    out["actions_per_goal"] = (f(a.actions * ok), n_ok)
+    out["path_ratio"] = (f(np.where(ok, _ratio(a.path_length, a.distance), 0.0)), n_ok)
+    out["smooth_dv"] = (f(a.abs_dv * done), steps)
+    out["smooth_dw"] = (f(a.abs_dw * done), steps)
+    out["energy_per_m"] = (f(a.wheel_travel * ok), f(a.distance * ok))
+    zero = np.zeros(n.shape)
+    if a.overrides is None:
+        out |= {k: (zero, zero) for k in ("override_rate", "unsafe_kept_rate")}
+    else:
+        out["override_rate"] = (f(a.overrides * done), steps)
+        out["unsafe_kept_rate"] = (f(a.unsafe_kept * done), steps)
     if a.discomfort is None:
-        return out | {k: nan for k in ("discomfort_rate", "intrusion_rate", "min_ped_dist_m", "stalled_rate",
-                                       "stalled_s", "path_irregularity")}
-    out["discomfort_rate"] = _ratio((a.discomfort * done).sum(-1), steps)
-    out["intrusion_rate"] = _ratio((a.intrusions * done).sum(-1), steps)
+        return out | {k: (zero, zero) for k in ("discomfort_rate", "intrusion_rate", "min_ped_dist_m", "stalled_rate",
+                                               "stalled_s", "path_irregularity")}
+    out["discomfort_rate"] = (f(a.discomfort * done), steps)
+    out["intrusion_rate"] = (f(a.intrusions * done), steps)
     seen = done & np.isfinite(a.min_ped_gap)
-    out["min_ped_dist_m"] = _ratio(np.where(seen, a.min_ped_gap, 0.0).sum(-1), seen.sum(-1))
-    out["stalled_rate"] = _ratio((a.stalled * done).sum(-1), steps)
-    out["stalled_s"] = _ratio((a.stalled * done).sum(-1) * dt, n)
-    out["path_irregularity"] = _ratio((a.turning * done).sum(-1), (a.path_length * done).sum(-1))
+    out["min_ped_dist_m"] = (f(np.where(seen, a.min_ped_gap, 0.0)), f(seen))
+    out["stalled_rate"] = (f(a.stalled * done), steps)
+    out["stalled_s"] = (f(a.stalled * done) * dt, n)
+    out["path_irregularity"] = (f(a.turning * done), f(a.path_length * done))
     return out
+
+
+def unit_metrics(a: Attempts, dt: float) -> dict[str, np.ndarray]:
+    """Every metric of `METRICS` for each unit; fields (units, attempts) -> {key: (units,)} (see `unit_sums`)."""
+    return {k: _ratio(num, den) for k, (num, den) in unit_sums(a, dt).items()}
+
+
+def _cells(a: Attempts, clusters: np.ndarray | None) -> Attempts:
+    """`a` as (seeds, copies, attempts): a (copies, attempts) record is one seed."""
+    a = _host(a)
+    if a.outcome.ndim == 2:
+        a = Attempts(*(None if x is None else x[None] for x in a))
+    elif a.outcome.ndim != 3:
+        raise ValueError(f"attempts must be (copies, targets) or (seeds, copies, targets), got {a.outcome.shape}")
+    if clusters is not None and np.shape(clusters) != a.outcome.shape[1:2]:
+        raise ValueError(f"clusters {np.shape(clusters)} must give one cluster per copy ({a.outcome.shape[1]})")
+    return a
+
+
+def _cluster_sums(x: np.ndarray, clusters: np.ndarray | None) -> np.ndarray:
+    """(seeds, copies) sums -> (seeds, clusters): copies of one cluster (e.g. a layout) added up."""
+    if clusters is None:
+        return x
+    ids, inv = np.unique(np.asarray(clusters), return_inverse=True)
+    out = np.zeros((x.shape[0], ids.size))
+    np.add.at(out, (slice(None), inv), x)
+    return out
+
+
+def _linearised(num: np.ndarray, den: np.ndarray) -> tuple[float, np.ndarray | None]:
+    """The pooled ratio R = Σnum / Σden of (seeds, clusters) cells, and each cell's linearised value
+    (num - R·den) / mean(den), whose mean is R's first-order error (the delta method); None when Σden = 0."""
+    total = den.sum()
+    if total <= 0:
+        return math.nan, None
+    r = num.sum() / total
+    return float(r), (num - r * den) / (total / den.size)
+
+
+def _seed_term(z: np.ndarray) -> tuple[float, float]:
+    """(variance, df) the training seeds add to the mean of z (seeds, clusters): the spread of the seed
+    means (which also holds each seed's episode noise once more: conservative); nothing with one seed."""
+    s = z.shape[0]
+    return (z.mean(1).var(ddof=1) / s, s - 1) if s > 1 else (0.0, math.inf)
+
+
+def _cluster_term(means: np.ndarray) -> tuple[float, float]:
+    """(variance, df) of the mean of per-cluster values (K,) (cluster means over seeds, or their paired differences)."""
+    k = means.size
+    return (means.var(ddof=1) / k, k - 1) if k > 1 else (0.0, math.inf)
+
+
+def _half_width(terms: list[tuple[float, float]], level: float = 0.95) -> tuple[float, float, float]:
+    """(half-width, standard error, df) for a sum of independent variance terms (v, df).
+
+    The half-width adds each term's own Student-t half-width in quadrature, so a term estimated from
+    3 training seeds keeps its 2 df (Welch-Satterthwaite's pooled df comes out liberal when such a term
+    happens to be estimated small: 91 % coverage measured, tests/test_evaluate.py). `df` is the
+    Student-t whose quantile is the half-width's multiplier, so that p < 1 − level exactly when the
+    interval excludes 0 (inf: the normal's).
+    """
+    v = sum(t for t, _ in terms)
+    if v <= 0:
+        return 0.0, 0.0, math.inf
+    half = math.sqrt(sum(t_quantile(d, level) ** 2 * t for t, d in terms if t > 0))
+    return half, math.sqrt(v), _df_of_multiplier(half / math.sqrt(v), level)
+
+
+def _df_of_multiplier(m: float, level: float) -> float:
+    """The df whose two-sided Student-t quantile at `level` is m (inf when m is at most the normal's)."""
+    from scipy.optimize import brentq
+
+    if m <= t_quantile(math.inf, level) * (1 + 1e-12):
+        return math.inf
+    return float(np.exp(brentq(lambda ld: t_quantile(float(np.exp(ld)), level) - m, np.log(0.05), np.log(1e7))))
+
+
+def ratio_interval(num: np.ndarray, den: np.ndarray, level: float = 0.95) -> tuple[float, float]:
+    """(pooled ratio, 95 % half-width) of a ratio metric from (seeds, clusters) sums: the training seeds'
+    and the clusters' (episodes') sampling both counted; half-width NaN with a single cell."""
+    r, z = _linearised(num, den)
+    if z is None:
+        return math.nan, math.nan
+    if z.size < 2:
+        return r, math.nan
+    return r, _half_width([_seed_term(z), _cluster_term(z.mean(0))], level)[0]
+
+
+def summarize(attempts: Attempts, dt: float, clusters: np.ndarray | None = None) -> dict[str, tuple[float, float]]:
+    """{metric: (value, 95 % half-width)}: each metric pooled over every finished attempt of the record.
+
+    `attempts` fields are (copies, targets) (a scripted policy, or one training seed) or (seeds,
+    copies, targets) (training seeds evaluated on the same copies: common random numbers). The interval
+    counts both the training seeds and the episodes: the copies, or the clusters they belong to
+    (`clusters` (copies,) ids, e.g. the layout of each copy of a layout list); see `ratio_interval`.
+    """
+    a = _cells(attempts, clusters)
+    return {k: ratio_interval(_cluster_sums(num, clusters), _cluster_sums(den, clusters))
+            for k, (num, den) in unit_sums(a, dt).items()}
+
+
+class Difference(NamedTuple):
+    """A paired difference a − b of one metric (`paired_difference`)."""
+
+    a: float
+    b: float
+    diff: float
+    half: float  # 95 % half-width.
+    p: float  # Two-sided p-value of diff = 0 (Student-t, Welch-Satterthwaite df).
+    df: float
+
+
+def paired_difference(a: Attempts, b: Attempts, dt: float, metric: str = "success_rate",
+                      clusters: np.ndarray | None = None, same_seeds: bool = False,
+                      level: float = 0.95) -> Difference:
+    """The difference of `metric` between two records of the same episodes, paired on their clusters.
+
+    `a`, `b`: (copies, targets) or (seeds, copies, targets) records with the same copies (the same
+    evaluation seeds, copy keys and counts: `experiments.benchmark` of one split). The clusters are
+    shared, so the variance of a − b counts the spread of the per-cluster differences of the
+    linearised values, where what the two share (scene, pedestrians' draws, first goals) cancels.
+    Each side's training seeds are its own (independent, a seed term each), unless `same_seeds`: the
+    same trained networks under two stacks (e.g. filter on and off), then paired seed by seed too.
+    """
+    ca, cb = _cells(a, clusters), _cells(b, clusters)
+    if ca.outcome.shape[1:] != cb.outcome.shape[1:]:
+        raise ValueError(f"records of different episodes cannot be paired: copies x targets {ca.outcome.shape[1:]} "
+                         f"!= {cb.outcome.shape[1:]}")
+    (na, da), (nb, db) = unit_sums(ca, dt)[metric], unit_sums(cb, dt)[metric]
+    ra, za = _linearised(_cluster_sums(na, clusters), _cluster_sums(da, clusters))
+    rb, zb = _linearised(_cluster_sums(nb, clusters), _cluster_sums(db, clusters))
+    if za is None or zb is None:
+        return Difference(ra, rb, math.nan, math.nan, math.nan, math.nan)
+    if same_seeds:
+        if za.shape != zb.shape:
+            raise ValueError(f"same_seeds needs records of the same seeds: {za.shape} != {zb.shape}")
+        terms = [_seed_term(za - zb)]
+    else:
+        terms = [_seed_term(za), _seed_term(zb)]
+    half, se, df = _half_width(terms + [_cluster_term(za.mean(0) - zb.mean(0))], level)
+    d = ra - rb
+    if se == 0:
+        p = 1.0 if d == 0 else 0.0
+    else:
+        from scipy.stats import t
+
+        p = float(2.0 * t.sf(abs(d) / se, df if math.isfinite(df) else 1e9))
+    return Difference(ra, rb, d, half, p, df)
 
 
 # Per-attempt crowd values for distributions: (key, axis label, scale).
@@ -366,18 +562,25 @@ def attempt_values(attempts: Attempts) -> dict[str, np.ndarray]:
             "path_irregularity": (a.turning / np.where(moved, a.path_length, 1.0))[moved]}
 
 
-def summarize(attempts: Attempts, dt: float) -> dict[str, tuple[float, float]]:
-    """{metric: (mean, 95 % half-width)} over units.
+def save_attempts(path: str, records: dict[str, Attempts], clusters: dict[str, np.ndarray | None]) -> None:
+    """Write per-attempt records {scenario: Attempts} and each one's clusters as one .npz (no pickle)."""
+    arrays = {}
+    for name, rec in records.items():
+        for field, x in zip(Attempts._fields, _host(rec)):
+            if x is not None:
+                arrays[f"{name}/{field}"] = x
+        if clusters.get(name) is not None:
+            arrays[f"{name}/_clusters"] = np.asarray(clusters[name])
+    np.savez_compressed(path, **arrays)
 
-    `attempts` fields are (copies, targets) for one policy (units = copies) or (seeds, copies,
-    targets) for several training seeds (units = seeds; each seed's copies are pooled first).
-    """
-    a = _host(attempts)
-    if a.outcome.ndim == 3:
-        a = Attempts(*(None if x is None else x.reshape(x.shape[0], -1) for x in a))
-    elif a.outcome.ndim != 2:
-        raise ValueError(f"attempts must be (copies, targets) or (seeds, copies, targets), got {a.outcome.shape}")
-    return {k: t_interval(v) for k, v in unit_metrics(a, dt).items()}
+
+def load_attempts(path: str) -> tuple[dict[str, Attempts], dict[str, np.ndarray | None]]:
+    """What `save_attempts` wrote: ({scenario: Attempts}, {scenario: clusters or None})."""
+    with np.load(path, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    names = list(dict.fromkeys(k.split("/", 1)[0] for k in data))
+    recs = {n: Attempts(*(data.get(f"{n}/{f}") for f in Attempts._fields)) for n in names}
+    return recs, {n: data.get(f"{n}/_clusters") for n in names}
 
 
 # ---------------------------------------------------------------------------------- tables

@@ -2,13 +2,15 @@
 
 Choosing anything (a configuration, a coefficient, a checkpoint) uses the dev split: evaluation seed
 0 on eval-1/2/3 and the 32 `procgen-dev` layouts. Reported numbers use the test split: the evaluation
-seeds below, never used while choosing, on eval-1/2/3 and the 64 `procgen-test` layouts. Training,
-its in-training monitor and `experiments.evaluate` refuse the test split; only
-`python -m experiments.benchmark split=test` runs it.
+seeds below, never used while choosing, on eval-1/2/3 and the 64 `procgen-test` layouts. Every other
+path (training and its monitor, `experiments.evaluate`, `experiments.failures`, `experiments.reproduce`,
+`evaluate_policy`, `run(cfg, env=..., eval_env=...)`) refuses the test split through `refuse_test`;
+only `python -m experiments.benchmark split=test` (`evaluate_split`) runs it.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import NamedTuple
 
 
@@ -31,6 +33,21 @@ def check_not_test(scenario: str, what: str) -> None:
     if bad:
         raise ValueError(f"{what}={scenario!r} uses {bad}, which is held out for reported numbers (docs/method.md D11): "
                          f"tune on 'procgen-dev', report with `python -m experiments.benchmark split=test`")
+
+
+def refuse_test(scenarios: Iterable[tuple[str, str]] = (), seeds: Iterable[tuple[str, int]] = ()) -> None:
+    """The one check every path outside `experiments.benchmark` calls (D11), before anything compiles.
+
+    Args:
+      scenarios: (what, scenario value) pairs, e.g. ("scenario", "procgen-test") or a mixture "a+b".
+      seeds: (what, evaluation seed) pairs.
+    Raises:
+      ValueError: the first value that belongs to the test split, named.
+    """
+    for what, scenario in scenarios:
+        check_not_test(scenario, what)
+    for what, seed in seeds:
+        check_not_test_seed(int(seed), what)
 
 
 def check_not_test_seed(seed: int, what: str = "seed") -> None:
