@@ -62,10 +62,10 @@ def parse(argv: list[str]) -> EvalConfig:
         raise ValueError(f"targets={cfg.targets} is invalid: must be >= 1")
     if cfg.copies < 1:
         raise ValueError(f"copies={cfg.copies} is invalid: must be >= 1")
-    from otd3_jax.splits import check_not_test, check_not_test_seed
+    from otd3_jax.splits import refuse_test
 
-    check_not_test_seed(cfg.seed)  # The test split runs through experiments.benchmark only (docs/method.md D11).
-    check_not_test(cfg.scenario, "scenario")
+    # The test split runs through experiments.benchmark only (docs/method.md D11).
+    refuse_test(scenarios=[("scenario", cfg.scenario)], seeds=[("seed", cfg.seed)])
     if cfg.policy not in POLICIES:
         raise ValueError(f"policy={cfg.policy!r} is invalid: must be one of {POLICIES}")
     if cfg.gif and cfg.policy != "trained":

@@ -51,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         cfg = merge_overrides(FailConfig, argv, what="argument")
+        from otd3_jax.splits import refuse_test
+
+        refuse_test(scenarios=[("scenario", cfg.scenario)], seeds=[("seed", cfg.seed)])  # D11, before anything loads.
         if cfg.copies < 1 or cfg.steps < 1 or cfg.stall_window < 1:
             raise ValueError(f"copies={cfg.copies}, steps={cfg.steps} and stall_window={cfg.stall_window} "
                              "must all be >= 1")

@@ -128,7 +128,10 @@ def parse(argv: list[str]) -> ReproConfig:
     """ReproConfig from key=value overrides, defaults resolved from the mode; ValueError if bad."""
     from otd3_jax.learner.config import merge_overrides
 
+    from otd3_jax.splits import refuse_test
+
     cfg = merge_overrides(ReproConfig, argv, what="argument")
+    refuse_test(seeds=[("eval_seed", cfg.eval_seed)])  # D11: before anything trains.
     mode = QUICK if cfg.quick else FULL
     for k in ("seeds", "total_steps", "num_envs", "targets", "copies"):
         v = getattr(cfg, k)

@@ -23,6 +23,8 @@ a rerun quick), then a progress bar over env transitions whose rate and ETA coun
            policy, exploration noise on, training scenarios)
   eval     success rate of the last evaluation: the benchmark's protocol (deterministic policy on
            eval_scenario, eval_envs copies x eval_targets consecutive targets, every attempt counted)
+  overrides  the share of that evaluation's actions the safety filter replaced (0 without a filter;
+           metrics.jsonl also has eval/unsafe_kept_rate)
   stage    curriculum stage (0: first scenario, 1: the training scenario)
 The run directory holds metrics.jsonl (a row per chunk), tb/ (TensorBoard), the newest
 keep_checkpoints checkpoints and, at the end, policy/ (what evaluate, benchmark and export read).

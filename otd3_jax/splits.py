@@ -10,6 +10,7 @@ only `python -m experiments.benchmark split=test` (`evaluate_split`) runs it.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable
 from typing import NamedTuple
 
@@ -28,8 +29,9 @@ TEST_SEEDS = SPLITS["test"].seeds
 
 
 def check_not_test(scenario: str, what: str) -> None:
-    """ValueError if a scenario value (a name, a path or a mixture "a+b") uses a test-only scenario."""
-    bad = [s for s in scenario.split("+") if s in TEST_SCENARIOS]
+    """ValueError if a scenario value (a name, a path, a mixture "a+b", or a layout "procgen-test/3" as
+    an env's spec names it) uses a test-only scenario."""
+    bad = [s for s in scenario.split("+") if re.sub(r"/\d+$", "", s) in TEST_SCENARIOS]
     if bad:
         raise ValueError(f"{what}={scenario!r} uses {bad}, which is held out for reported numbers (docs/method.md D11): "
                          f"tune on 'procgen-dev', report with `python -m experiments.benchmark split=test`")

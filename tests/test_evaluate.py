@@ -94,9 +94,10 @@ def test_table_columns_present_and_finite(straight, tmp_path):
     assert len(vals) == 2 * len(METRICS) and sum(not math.isfinite(v) for v in vals) == 2  # min_ped_dist_m.
     # The columns before the crowd metrics keep their order; the crowd metrics are appended.
     keys = [k for k, _, _ in METRICS]
-    assert keys[:10] == ["success_rate", "static_collision_rate", "ped_collision_rate", "timeout_rate",
-                         "time_to_goal_s", "actions_per_goal", "path_ratio", "smooth_dv", "smooth_dw", "energy_per_m"]
-    assert keys[10:] == ["discomfort_rate", "intrusion_rate", "min_ped_dist_m", "stalled_rate", "stalled_s",
+    assert keys[:12] == ["success_rate", "static_collision_rate", "ped_collision_rate", "timeout_rate",
+                         "override_rate", "unsafe_kept_rate", "time_to_goal_s", "actions_per_goal", "path_ratio",
+                         "smooth_dv", "smooth_dw", "energy_per_m"]
+    assert keys[12:] == ["discomfort_rate", "intrusion_rate", "min_ped_dist_m", "stalled_rate", "stalled_s",
                          "path_irregularity"]
 
 
@@ -116,6 +117,20 @@ def test_with_the_safety_filter_the_wall_policy_times_out_instead():
                                                                                       env.scenario))
     assert np.all(a.outcome == 3)
     assert np.all(a.actions == env.params.episode_steps)
+    # Every action from the wall on is replaced by a stop, and counted: the table states the filter's share.
+    assert np.all(a.overrides > 0) and np.all(a.overrides <= a.actions) and np.all(a.unsafe_kept == 0)
+    assert np.all(a.overrides[:, 0] < a.actions[:, 0])  # The first attempt drove before it reached the wall.
+    s = summarize(a, env.params.dt)
+    assert s["override_rate"][0] == pytest.approx(a.overrides.sum() / a.actions.sum())
+    assert s["unsafe_kept_rate"][0] == 0.0
+    rates = jax.device_get(attempt_rates(a))
+    assert rates["override_rate"] == pytest.approx(s["override_rate"][0])
+
+
+def test_without_a_filter_no_action_is_counted_as_overridden(straight):
+    env, a = straight
+    assert not env.params.safety_filter and np.all(a.overrides == 0) and np.all(a.unsafe_kept == 0)
+    assert summarize(a, env.params.dt)["override_rate"][0] == 0.0
 
 
 def test_step_budget_leaves_unfinished_attempts_marked():
@@ -131,12 +146,78 @@ def test_t_interval_and_seed_pooling():
     m, h = t_interval(np.array([1.0, 2.0, 3.0]))
     assert m == 2.0 and math.isclose(h, 4.303 * 1.0 / math.sqrt(3), rel_tol=1e-4)
     assert math.isnan(t_interval(np.array([5.0]))[1])
-    # Three seeds x two copies: the unit is the seed, its copies pooled.
+    # Three seeds x two copies: every attempt pooled.
     out = np.array([[[0, 0], [0, 1]], [[0, 0], [0, 0]], [[1, 1], [1, 1]]], np.int32)  # (3, 2, 2)
     z = np.ones_like(out, np.float32)
     a = Attempts(out, z.astype(np.int32), z, z, z, z, z)
     s = summarize(a, 0.25)
-    assert math.isclose(s["success_rate"][0], (0.75 + 1.0 + 0.0) / 3)
+    assert math.isclose(s["success_rate"][0], 7 / 12)
+
+
+def _crossed(rng, seeds, copies, targets, p, seed_sd, copy_sd):
+    """Attempts of a crossed design: success probability p + seed effect + copy effect, per attempt."""
+    pr = np.clip(p + rng.normal(0, seed_sd, (seeds, 1)) + rng.normal(0, copy_sd, (1, copies)), 0, 1)
+    out = (rng.random((seeds, copies, targets)) >= pr[..., None]).astype(np.int32)  # 0 = success, else static.
+    z = np.ones(out.shape, np.float32)
+    return Attempts(out, z.astype(np.int32), z, z, z, z, z)
+
+
+@pytest.mark.parametrize("seed_sd,copy_sd", [(0.02, 0.0), (0.0, 0.03), (0.02, 0.03)])
+def test_the_interval_covers_the_mean_under_seed_and_episode_sampling(seed_sd, copy_sd):
+    """3 training seeds x 48 copies x 100 targets: the 95 % interval covers the true success rate in at
+    least 93 % of 400 draws whether the seeds, the episodes or both vary, and is less than 1.8x the
+    width the estimate's true spread needs. Measured 2026-12-18: 95.5 / 99.8 / 96.3 % coverage (the
+    copy-only case is conservative: the seed term counts each seed's episode noise once more); a
+    t-interval over the seed means alone covered 100 % of the copy-only case, a pooled-df
+    Welch-Satterthwaite interval 91 % of the seed-only case."""
+    rng = np.random.default_rng(0)
+    draws = [_crossed(rng, 3, 48, 100, 0.9, seed_sd, copy_sd) for _ in range(400)]
+    rows = [summarize(a, 0.25)["success_rate"] for a in draws]
+    est, half = np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
+    assert np.mean(np.abs(est - 0.9) <= half) >= 0.93
+    # Only the seeds vary: no wider than the seed means' t-interval (exact then) by more than 10 %.
+    # Only the episodes vary: that interval, blind to them (every seed sees the same copies),
+    # undercovers; ours stays within 1.8x of what the estimate's true spread needs.
+    by_seed = [t_interval((a.outcome == 0).mean((1, 2))) for a in draws]
+    if copy_sd == 0.0:
+        assert half.mean() <= 1.1 * np.mean([h for _, h in by_seed])
+    if seed_sd == 0.0:
+        assert np.mean([abs(m - 0.9) <= h for m, h in by_seed]) < 0.9
+        assert half.mean() < 1.8 * 1.96 * est.std()
+
+
+def _first(a: Attempts) -> Attempts:
+    return Attempts(*(None if x is None else x[0] for x in a))
+
+
+def test_one_seed_interval_is_the_t_interval_over_copies():
+    """A script (one "seed"): the interval is Student's over the copies' success rates (equal counts)."""
+    a = _crossed(np.random.default_rng(1), 1, 16, 25, 0.8, 0.0, 0.1)
+    rates = (a.outcome[0] == 0).mean(-1)
+    m, h = t_interval(rates)
+    s = summarize(_first(a), 0.25)["success_rate"]
+    assert s[0] == pytest.approx(m) and s[1] == pytest.approx(h)
+    # Clusters: copies 2k and 2k+1 as one layout: the interval is over 8 layout means.
+    clustered = summarize(_first(a), 0.25, clusters=np.arange(16) // 2)["success_rate"]
+    assert clustered == pytest.approx(t_interval(rates.reshape(8, 2).mean(-1)))
+
+
+def test_paired_difference_of_identical_records_and_of_a_worse_one():
+    from otd3_jax.evaluate import paired_difference
+
+    rng = np.random.default_rng(2)
+    a = _crossed(rng, 3, 48, 100, 0.9, 0.01, 0.03)
+    same = paired_difference(a, a, 0.25)
+    assert same.diff == 0.0 and same.diff - same.half <= 0.0 <= same.diff + same.half and same.p == 1.0
+    assert paired_difference(a, a, 0.25, same_seeds=True).half == 0.0  # The same networks, the same episodes.
+    # b: the same episodes with 3 % of a's successes turned into collisions.
+    worse = np.where((a.outcome == 0) & (rng.random(a.outcome.shape) < 0.03), 1, a.outcome).astype(np.int32)
+    d = paired_difference(a, a._replace(outcome=worse), 0.25, same_seeds=True)
+    assert 0.02 < d.diff < 0.035 and d.diff - d.half > 0 and d.p < 0.01
+    # Unpaired seeds (two trainings): wider, still one-sided here.
+    assert paired_difference(a, a._replace(outcome=worse), 0.25).half > d.half
+    with pytest.raises(ValueError, match="different episodes"):
+        paired_difference(a, Attempts(*(None if x is None else x[:, :40] for x in a)), 0.25)
 
 
 def test_bad_protocol_arguments_raise():

@@ -251,11 +251,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     """Range checks with messages naming the value and the allowed range."""
     _check("algo", cfg.algo in ALGOS, f"one of {ALGOS}", cfg.algo)
     _check("scenario", all(scenario_names(cfg.scenario)), "a scenario name or path, or a mixture 'a+b'", cfg.scenario)
-    from otd3_jax.splits import check_not_test  # Training and its monitor never see a test layout (D11).
+    from otd3_jax.splits import refuse_test  # Training and its monitor never see a test layout (D11).
 
-    check_not_test(cfg.scenario, "scenario")
-    check_not_test(cfg.eval_scenario, "eval_scenario")
-    check_not_test(cfg.curriculum.first, "curriculum.first")
+    refuse_test(scenarios=[("scenario", cfg.scenario), ("eval_scenario", cfg.eval_scenario),
+                           ("curriculum.first", cfg.curriculum.first)])
     _check("num_envs", cfg.num_envs >= 1, ">= 1", cfg.num_envs)
     _check("num_seeds", cfg.num_seeds >= 1, ">= 1", cfg.num_seeds)
     _check("total_steps", cfg.total_steps >= cfg.num_envs, f">= num_envs ({cfg.num_envs})", cfg.total_steps)

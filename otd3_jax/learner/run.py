@@ -508,7 +508,8 @@ def _train(cfg: config.TrainConfig, run_dir: str, ts: train.TrainState, chunks: 
                 progress_fn(row["env_steps"], json.loads(json.dumps(row)))  # The row as metrics.jsonl holds it.
             bar.update(per_chunk)
             bar.set_postfix(sps=f"{row['perf/env_steps_per_s']:.0f}", success=f"{row['training/success_rate']:.2f}",
-                            eval=f"{last_eval.get('success_rate', float('nan')):.2f}", stage=row["stage"])
+                            eval=f"{last_eval.get('success_rate', float('nan')):.2f}",
+                            overrides=f"{last_eval.get('override_rate', float('nan')):.3f}", stage=row["stage"])
             if last_chunk:  # The policy first: a checkpoint marked `policy` vouches for it (_policy_current).
                 save_policy(run_dir, ts.params, cfg, env)
                 save_checkpoint(run_dir, i, ts, cfg.checkpoint_buffer, policy=True, keep=cfg.keep_checkpoints)
@@ -540,6 +541,12 @@ def run(cfg: config.TrainConfig, log=print, progress_fn=None, env=None, eval_env
       ValueError: a config or resume that cannot run, before anything is compiled or written.
       NonFiniteError: a NaN/Inf loss or parameter; the last good checkpoint is kept.
     """
+    from otd3_jax.env.scenarios import ScenarioSpec
+    from otd3_jax.splits import refuse_test
+
+    # D11: an env of a test layout is refused as a config naming it is (config.validate), before compiling.
+    refuse_test(scenarios=[(what, e.spec.name) for what, e in (("env", env), ("eval_env", eval_env))
+                           if isinstance(getattr(e, "spec", None), ScenarioSpec)])
     plan = plan_resume(cfg) if cfg.resume else None
     start_chunk = 0 if plan is None else int(plan.mark["chunk"]) + 1
     cfg = cfg if plan is None else plan.config
@@ -583,6 +590,7 @@ def run(cfg: config.TrainConfig, log=print, progress_fn=None, env=None, eval_env
     log(f"final evaluation on {config.eval_scenario_of(cfg)} (deterministic policy, {cfg.eval_envs} copies x "
         f"{cfg.eval_targets} targets): success_rate={last_eval.get('success_rate', float('nan')):.3f} "
         f"collision_rate={last_eval.get('collision_rate', float('nan')):.3f} "
-        f"timeout_rate={last_eval.get('timeout_rate', float('nan')):.3f} goals={last_eval.get('goals', 0):.0f}")
+        f"timeout_rate={last_eval.get('timeout_rate', float('nan')):.3f} goals={last_eval.get('goals', 0):.0f} "
+        f"override_rate={last_eval.get('override_rate', float('nan')):.3f} (share of actions the safety filter replaced)")
     log(f"policy saved to {os.path.abspath(os.path.join(run_dir, 'policy'))}")
     return {"eval": last_eval, "run_dir": run_dir, "state": ts}

@@ -329,7 +329,8 @@ def make_evaluate(cfg: TrainConfig, eval_env, own_eval: bool, policy: Callable) 
 
     With our env it is the evaluation protocol itself (`otd3_jax.evaluate.protocol_rollout`):
     `eval_envs` copies, `eval_targets` consecutive targets each (copy i in layout i mod count with our
-    scenarios), so the training curve's success rate is the tables' (`attempt_rates`). Any other
+    scenarios), so the training curve's success rate is the tables' (`attempt_rates`), with the safety
+    filter's override_rate and unsafe_kept_rate (shares of the actions) beside it. Any other
     brax `Env` has no goals to count: `eval_steps` steps of `eval_envs` copies, its reward and
     whatever of our metric keys it reports, per ended episode.
     """
@@ -346,7 +347,9 @@ def make_evaluate(cfg: TrainConfig, eval_env, own_eval: bool, policy: Callable) 
                         collision_rate=rates["static_collision_rate"] + rates["ped_collision_rate"],
                         timeout_rate=rates["timeout_rate"], goals=jnp.sum(attempts.outcome == 0).astype(jnp.float32),
                         episodes=jnp.asarray(attempts.outcome.size, jnp.float32),
-                        avg_reward=reward / (steps * cfg.eval_envs))
+                        avg_reward=reward / (steps * cfg.eval_envs),
+                        # The filter's share of the executed actions (docs/method.md D12), beside the rates.
+                        override_rate=rates["override_rate"], unsafe_kept_rate=rates["unsafe_kept_rate"])
 
         return evaluate
     if not cfg.eval_steps:
