@@ -89,10 +89,13 @@ def compare(cfg: CompareConfig, log=print) -> list[dict]:
         raise ValueError(f"the benchmarks ran with different control periods dt ({env_a['dt']} vs {env_b['dt']})")
     dt = env_a["dt"]
     other = sorted(k for k in set(env_a) | set(env_b) if k not in FILTER_KEYS and env_a.get(k) != env_b.get(k))
+    # The same trained networks under two stacks (filter on / off, other env options): pair their seeds too.
+    same_seeds = (sa["policy"] == sb["policy"] == "trained" and sa["training_seeds"] == sb["training_seeds"] > 1
+                  and os.path.realpath(sa["run_dir"]) == os.path.realpath(sb["run_dir"]))
     rows = []
     for name in scenarios:
         for metric in cfg.metrics:
-            d = paired_difference(ra[name], rb[name], dt, metric, ca[name])
+            d = paired_difference(ra[name], rb[name], dt, metric, ca[name], same_seeds=same_seeds)
             rows.append(dict(scenario=name, metric=metric, a=d.a, b=d.b, diff=d.diff, lo=d.diff - d.half,
                              hi=d.diff + d.half, p=d.p, df=d.df))
     la, lb = _label(sa, cfg.a), _label(sb, cfg.b)
@@ -103,7 +106,7 @@ def compare(cfg: CompareConfig, log=print) -> list[dict]:
         w.writerow(["scenario", "metric", "a", "b", "diff", "ci95_lo", "ci95_hi", "p", "df"])
         for r in rows:
             w.writerow([r["scenario"], r["metric"]] + [f"{r[k]:.6g}" for k in ("a", "b", "diff", "lo", "hi", "p", "df")])
-    md = markdown(rows, la, lb, sa, other)
+    md = markdown(rows, la, lb, sa, other, same_seeds)
     with open(os.path.join(out_dir, "compare.md"), "w") as f:
         f.write(md)
     log(md)
@@ -121,10 +124,12 @@ def _pct(x: float, sign: bool = False) -> str:
     return "–" if not math.isfinite(x) else f"{100 * x:+.2f}" if sign else f"{100 * x:.2f}"
 
 
-def markdown(rows: list[dict], la: str, lb: str, summary: dict, other_env: list[str]) -> str:
+def markdown(rows: list[dict], la: str, lb: str, summary: dict, other_env: list[str], same_seeds: bool) -> str:
     """compare.md: a row per scenario and metric, in points (percent of attempts or actions, ×100 otherwise)."""
+    pairing = ("the shared episodes, and the same trained networks paired seed by seed" if same_seeds else
+               "the shared episodes (each side's training seeds independent)")
     lines = [f"### {la} (a) vs {lb} (b), {summary['split']} split, evaluation seeds {summary['seeds']}", "",
-             "Paired on the shared episodes (docs/benchmark.md); values ×100 (points for the rates); "
+             f"Paired on {pairing} (docs/benchmark.md); values ×100 (points for the rates); "
              "a 95 % interval that excludes 0 is a difference these episodes and training seeds can tell apart.", ""]
     if other_env:
         lines += [f"Note: the two ran under different env options ({', '.join(other_env)}): their copies share keys, "

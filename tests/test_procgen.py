@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 import pytest
 
 from otd3_jax import env as E
@@ -92,6 +95,53 @@ def test_no_training_path_selects_the_test_split():
     with pytest.raises(ValueError, match="held out"):
         check_not_test("procgen-test", "scenario")
     assert set(SPLITS["dev"].seeds).isdisjoint(TEST_SEEDS) and "procgen-test" in SPLITS["test"].scenarios
+
+
+HELD_OUT = r"held out for reported numbers \(docs/method.md D11\)"  # experiments.evaluate's words (refuse_test).
+
+
+def test_failures_refuses_the_test_split(capsys):
+    from experiments import failures
+
+    for arg in ("scenario=procgen-test", f"seed={TEST_SEEDS[1]}"):
+        assert failures.main(["run_dir=pretrained/otd3", arg]) == 2
+        assert re.search(HELD_OUT, capsys.readouterr().err)
+
+
+def test_reproduce_refuses_a_test_evaluation_seed_before_training(monkeypatch, capsys):
+    from experiments import reproduce
+
+    monkeypatch.setattr(reproduce, "train_all", lambda *a, **k: pytest.fail("trained"), raising=False)
+    with pytest.raises(ValueError, match=HELD_OUT):
+        reproduce.parse(["quick=true", "eval_seed=1009"])
+    assert reproduce.main(["quick=true", "eval_seed=1009"]) == 2
+    assert re.search(HELD_OUT, capsys.readouterr().err)
+
+
+def test_evaluate_policy_refuses_the_test_split_before_it_compiles(monkeypatch):
+    import experiments.evaluate as ev
+
+    monkeypatch.setattr(ev, "_evaluate", lambda *a, **k: pytest.fail("evaluated"))
+    with pytest.raises(ValueError, match=HELD_OUT):
+        ev.evaluate_policy("pretrained/otd3", ["eval-3"], seeds=TEST_SEEDS)
+    with pytest.raises(ValueError, match=HELD_OUT):
+        ev.evaluate_policy("pretrained/otd3", ["procgen-test"])
+    with pytest.raises(ValueError, match=HELD_OUT):
+        ev.evaluate_policy("pretrained/otd3", ["eval-1"], seed=TEST_SEEDS[2])
+
+
+def test_run_refuses_an_env_of_a_test_layout_before_it_compiles(monkeypatch):
+    from otd3_jax.learner import run as R
+    from otd3_jax.learner.config import parse_overrides
+
+    monkeypatch.setattr(R, "_jitted", lambda *a, **k: pytest.fail("compiled"))
+    cfg = parse_overrides(["total_steps=64", "num_envs=2", "progress=false"])
+    test_env = E.make("procgen-test", share_with=("procgen-test",), num_beams=36, obs_bins=0)
+    assert test_env.spec.name.startswith("procgen-test")
+    with pytest.raises(ValueError, match=HELD_OUT):
+        R.run(cfg, eval_env=test_env, log=lambda *_: None)
+    with pytest.raises(ValueError, match=HELD_OUT):
+        R.run(cfg, env=test_env, log=lambda *_: None)
 
 
 @pytest.mark.slow  # Default-suite budget (issue 17): a procgen env step; -m slow runs it.
