@@ -37,7 +37,9 @@ class EnvConfig:
     dt: float = 0.25  # Control period (D2).
     substeps: int = 5
     episode_time: float = 60.0  # s simulated per goal attempt (D2).
-    safety_filter: bool = False  # D6; on in the otd3 preset.
+    # D6; on in the otd3 preset. It reads the simulator's true pedestrian state (an oracle, D13): every
+    # table states the share of actions it replaced (override_rate) beside the network's own result.
+    safety_filter: bool = False
     safety_margin: float = 0.05
     safety_fallback: str = "stop"  # D6 stop (hold pose, the paper) | evade (step away from pedestrians).
     safety_horizon: int = 1  # evade: actions of look-ahead at pedestrians (1 = the next pose only).
@@ -88,7 +90,8 @@ class LearnerConfig:
     n_step: int = 1
     # Not in the paper: "hint" regularises the actor towards the hint follower's action (a full-speed
     # step towards the path hint's waypoint) as TD3+BC does towards a dataset's actions
-    # (`losses.demo_actor_loss`), at training time only: the policy acts by its network alone.
+    # (`losses.demo_actor_loss`), at training time only: at run time the actions are the network's
+    # (less those a safety filter replaces, its override_rate).
     # "dwa" towards the DWA local planner's action (`otd3_jax.dwa`: it steers by the lidar, towards
     # the hint's waypoint when observed). demo_weight decays linearly to 0 over the first demo_decay of
     # total_steps (0 = constant). "hint" needs env.path_hint=true; both omni actions and a TD3 algo.
@@ -389,8 +392,8 @@ NAMED_PRESETS: dict[str, list[str]] = {
     # evasive filter looking 4 actions (1 s) ahead at pedestrians, a new procedural layout at every
     # respawn beside the crowded and rooms layouts, 5-step TD targets, and the actor regularised
     # towards the DWA local planner's action (`otd3_jax.dwa`, steering by the lidar towards the hint's
-    # waypoint) at training time (TD3+BC's form; its network alone acts), every transition labelled
-    # once as it is collected.
+    # waypoint) at training time (TD3+BC's form: the executed actions are the network's, less the
+    # evasive filter's overrides, ~4-10 % of them), every transition labelled once as it is collected.
     # docs/experiments.md has the evidence for each, chosen on the dev split.
     "otd3-plus": ["algo=otd3", "env.safety_fallback=evade", "env.safety_horizon=4", "env.path_hint=true",
                   "env.path_clearance=0.4", "env.reward.near_threshold=0.4", "env.lidar_history=2", "her.strategy=none",
