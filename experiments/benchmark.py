@@ -41,7 +41,7 @@ class BenchmarkConfig:
     run_dir: str = ""
     split: str = "dev"
     policy: str = "trained"  # trained | hint | dwa
-    filter: str = "on"  # on (the run's env options) | off (env.safety_filter=false: the policy's actions unfiltered)
+    filter: bool = True  # on / true: the run's env options; off / false: env.safety_filter=false (unfiltered)
     targets: int = 100
     copies: int = 16
     list_targets: int = 25
@@ -59,8 +59,6 @@ def parse(argv: list[str]) -> BenchmarkConfig:
         raise ValueError(f"split={cfg.split!r} is invalid: must be one of {sorted(SPLITS)}")
     if cfg.policy not in ("trained", "hint", "dwa"):
         raise ValueError(f"policy={cfg.policy!r} is invalid: must be 'trained', 'hint' or 'dwa'")
-    if cfg.filter not in ("on", "off"):
-        raise ValueError(f"filter={cfg.filter!r} is invalid: must be 'on' or 'off'")
     for k in ("targets", "copies", "list_targets"):
         if getattr(cfg, k) < 1:
             raise ValueError(f"{k}={getattr(cfg, k)} is invalid: must be >= 1")
@@ -71,7 +69,7 @@ def default_out_dir(cfg: BenchmarkConfig) -> str:
     """eval/<policy folder>/benchmark-<split>[-hint|-dwa]: never inside the policy folder (pretrained/ stays clean)."""
     name = os.path.basename(os.path.normpath(cfg.run_dir))
     return os.path.join("eval", name, f"benchmark-{cfg.split}" + ("" if cfg.policy == "trained" else f"-{cfg.policy}")
-                        + ("-filter-off" if cfg.filter == "off" else ""))
+                        + ("" if cfg.filter else "-filter-off"))
 
 
 LABELS = {"trained": "", "hint": " (planner alone)", "dwa": " (DWA)"}
@@ -86,12 +84,12 @@ def run(cfg: BenchmarkConfig, log=print) -> dict:
 
     split = SPLITS[cfg.split]
     res = evaluate_split(cfg.run_dir, cfg.split, cfg.targets, cfg.copies, log=log,
-                         env_overrides=("env.safety_filter=false",) if cfg.filter == "off" else (),
+                         env_overrides=() if cfg.filter else ("env.safety_filter=false",),
                          scripted="" if cfg.policy == "trained" else cfg.policy, list_targets=cfg.list_targets)
     tcfg, dt, clusters = res["_config"], res["_env"].params.dt, res["_clusters"]
     rows = {name: summarize(res[name], dt, clusters[name]) for name in split.scenarios}
     name = os.path.basename(os.path.normpath(cfg.run_dir)) + LABELS[cfg.policy] + (
-        ", filter off" if cfg.filter == "off" else "")
+        "" if cfg.filter else ", filter off")
     seeds = tcfg.num_seeds if cfg.policy == "trained" else 1
     units = (f"{seeds} training seeds x episodes" if seeds > 1 else
              "episodes (one training seed)" if cfg.policy == "trained" else "episodes (a script: no training seed)")
@@ -105,7 +103,8 @@ def run(cfg: BenchmarkConfig, log=print) -> dict:
         f.write(md)
     save_attempts(os.path.join(out_dir, "attempts.npz"), {n: res[n] for n in split.scenarios}, clusters)
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
-        json.dump({"run_dir": cfg.run_dir, "split": cfg.split, "policy": cfg.policy, "filter": cfg.filter,
+        json.dump({"run_dir": cfg.run_dir, "split": cfg.split, "policy": cfg.policy,
+                   "filter": "on" if cfg.filter else "off",
                    "seeds": list(split.seeds), "training_seeds": seeds, "targets": cfg.targets,
                    "copies": cfg.copies, "list_targets": cfg.list_targets, "uses_at_run_time": uses,
                    "env": {k: v for k, v in sorted(env_kwargs(tcfg).items()) if isinstance(v, (bool, int, float, str))},

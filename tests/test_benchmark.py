@@ -20,6 +20,7 @@ def test_bad_arguments_are_clear_errors(capsys):
     assert benchmark.main([f"run_dir={OTD3}", "copies=0"]) == 2
     assert benchmark.main([f"run_dir={OTD3}", "policy=planner"]) == 2
     assert benchmark.main([f"run_dir={OTD3}", "spilt=dev"]) == 2  # Unknown key.
+    assert benchmark.main([f"run_dir={OTD3}", "filter=maybe"]) == 2
 
 
 def test_default_out_dir_is_outside_the_policy_folder():
@@ -29,6 +30,10 @@ def test_default_out_dir_is_outside_the_policy_folder():
     assert benchmark.default_out_dir(cfg).endswith("benchmark-dev-hint")
     cfg = benchmark.parse([f"run_dir={OTD3}", "split=dev", "policy=dwa"])
     assert benchmark.default_out_dir(cfg).endswith("benchmark-dev-dwa")
+    for off in ("filter=off", "filter=false"):  # YAML reads "off" as false.
+        cfg = benchmark.parse([f"run_dir={OTD3}", "split=test", "policy=hint", off])
+        assert cfg.filter is False and benchmark.default_out_dir(cfg).endswith("benchmark-test-hint-filter-off")
+    assert benchmark.parse([f"run_dir={OTD3}", "filter=on"]).filter is True
 
 
 @pytest.mark.slow
