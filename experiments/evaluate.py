@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         label = f"{tcfg.algo}" + (f" ({tcfg.num_seeds} seeds)" if tcfg.num_seeds > 1 else "")
     label += "".join(f", {o}" for o in cfg.env)
     for name in names:
-        rows = {label: summarize(res[name], env.params.dt)}
+        rows = {label: summarize(res[name], env.params.dt, res["_clusters"][name])}
         scen = os.path.splitext(os.path.basename(name))[0]
         md = write_tables(rows, os.path.join(out_dir, scen), title=f"{scen}: {cfg.copies} copies x {cfg.targets} "
                           f"targets, seed {cfg.seed}, mean ± 95% interval")
