@@ -16,8 +16,9 @@ and env.<option>=<value> to evaluate under other env options than the policy tra
 env.safety_fallback=evade, env.lidar_noise_std=0.02; the observation layout must stay the same, so
 num_beams, obs_bins, lidar_history, action_mode, path_hint and path_grid are refused).
 Writes <out_dir>/<scenario>/table.md and table.csv and prints each table. The policy runs with the
-env options it was trained with (safety filter included) unless env.* says otherwise; a run with
-several seeds is evaluated seed by seed and its interval is over seeds, otherwise over copies.
+env options it was trained with (safety filter included) unless env.* says otherwise; each table
+states the share of actions the filter replaced (override_rate), and every metric is pooled over the
+attempts with a 95 % interval that counts the training seeds and the copies (docs/benchmark.md).
 """
 
 from __future__ import annotations
