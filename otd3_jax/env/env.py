@@ -42,14 +42,14 @@ import numpy as np
 from otd3_jax.env import fastrand
 from otd3_jax._quiet import Env, State
 
-from otd3_jax.env import kinematics, lidar, observation, pedestrians, planner
+from otd3_jax.env import kinematics, lidar, observation, pedestrians, planner, safety, sensors
 from otd3_jax.env.reward import reward as compute_reward
 from otd3_jax.env.scenarios import ScenarioSpec, draw_layout, get_spec, get_specs, to_data
-from otd3_jax.env.scene import (FAR, inside_bounds, materialize, ped_clearance, ped_clearance_ahead, ped_clearance_xy,
+from otd3_jax.env.scene import (inside_bounds, materialize, ped_clearance, ped_clearance_ahead, ped_clearance_xy,
                                 pick_best, static_clearance, static_clearance_xy)
 from otd3_jax.env.types import EnvParams, EnvState, RewardCoefs, ScenarioData, Scene
 
-EVADE_DIRECTIONS = 8  # Candidate escape translations of the "evade" safety fallback.
+EVADE_DIRECTIONS = safety.EVADE_DIRECTIONS  # Candidate escape translations of the "evade" safety fallback.
 METRIC_KEYS = ("goals", "static_collisions", "ped_collisions", "timeouts", "overrides", "unsafe_kept", "episodes")
 
 
@@ -222,8 +222,11 @@ class NavEnv(Env):
         key, sub = jax.random.split(es.key)
         k_ped, k_wp, k_noise, k_goal, k_respawn = fastrand.split(sub, 5)
 
-        # EXECUTE: the twist the wheels can really give (D1).
-        body, wheels = kinematics.execute(action, p)
+        # EXECUTE: the twist the wheels can really give (D1). Realistic sensors (D14): the action
+        # chosen now is executed at the next step; this step executes the one chosen before. The
+        # filter sits at the base and checks the twist when it is executed, with the newest scan.
+        executed = es.pending if p.realistic else action
+        body, wheels = kinematics.execute(executed, p)
         overridden = unsafe_kept = jnp.zeros((), bool)
         if p.safety_filter:
             body, wheels, overridden, unsafe_kept = self._filter(es, body, wheels)
@@ -251,12 +254,15 @@ class NavEnv(Env):
         peds = pedestrians.renew_waypoints(peds, k_wp, es.scene, es.scenario, blocked, p.ped_radius)
         collided = hit_static | hit_ped
         twist = kinematics.body_to_world(body, pose[2])
+        if p.realistic:  # Odometry measures the executed twist with noise (D14).
+            twist = sensors.noisy_twist(twist, fastrand.split(k_noise, 2)[1], es.sensor_noise)
 
         # EPISODE END (D3): arrival depends on the pose only, so it is known before sensing.
         arrived = (jnp.linalg.norm(es.goal - pose[:2]) < p.goal_radius) & ~collided
         t = es.t + 1
         timeout = (t >= p.episode_steps) & ~collided & ~arrived
-        stepped = es.replace(pose=pose, twist=twist, wheel_speeds=wheels, t=t, collided=collided, peds=peds, key=key)
+        stepped = es.replace(pose=pose, twist=twist, wheel_speeds=wheels, t=t, collided=collided, peds=peds, key=key,
+                             pending=action if p.realistic else es.pending)
         return dict(stepped=stepped, hit_static=hit_static, hit_ped=hit_ped, collided=collided, arrived=arrived,
                     timeout=timeout, done=collided | arrived | timeout, overridden=overridden,
                     unsafe_kept=unsafe_kept, k_noise=k_noise,
@@ -301,10 +307,17 @@ class NavEnv(Env):
         return planner.waypoint(es.path_field, es.scene, pose[:2], es.goal, self.params)
 
     def _scan(self, es: EnvState, key: jax.Array, fence: bool = True) -> jax.Array:
-        """The lidar scan (num_beams,) from es's pose, scene and pedestrians."""
+        """The lidar scan (num_beams,) from es's pose, scene and pedestrians (realistic: as the sensor reads it)."""
         p = self.params
-        return lidar.scan(es.scene, es.pose[:2], es.pose[2], p.num_beams, p.max_range, es.peds, p.ped_radius,
-                          p.lidar_noise_std, key, fence)
+        ranges = lidar.scan(es.scene, es.pose[:2], es.pose[2], p.num_beams, p.max_range, es.peds, p.ped_radius,
+                            p.lidar_noise_std, key, fence)
+        return self._read(ranges, key, es.sensor_noise)
+
+    def _read(self, ranges: jax.Array, key: jax.Array, noise: jax.Array) -> jax.Array:
+        """The sensor's reading (num_beams,) of true ranges: themselves (ideal), or corrupted (realistic, D14)."""
+        if not self.params.realistic:
+            return ranges
+        return sensors.corrupt_scan(ranges, fastrand.split(key, 2)[0], noise, self.params.max_range)
 
     def _sense(self, es: EnvState, adv: dict, nxt: EnvState, ranges: jax.Array | None = None) -> State:
         """SENSE AND REWARD (eq. 19, D4) for the transition es -> stepped and the next state nxt.
@@ -325,6 +338,9 @@ class NavEnv(Env):
             fresh = jnp.broadcast_to(observation.pooled(ranges, p), hist.shape)
             nxt = nxt.replace(lidar_hist=jnp.where(collided, fresh, hist))
         nxt = nxt.replace(lidar=ranges)
+        if p.scan_history:  # The scan this step started from, and its pose, become the previous one.
+            nxt = nxt.replace(scan_prev=jnp.where(collided, ranges, es.lidar),
+                              pose_prev=jnp.where(collided, nxt.pose, es.pose))
         last_obs = self._observe(stepped.replace(lidar=jnp.where(collided, es.lidar, ranges), lidar_hist=hist),
                                  None if aim is None else observation.guide_features(stepped.pose, aim, length))
 
@@ -345,7 +361,8 @@ class NavEnv(Env):
         return free[0] & (steps[0] == self.params.safety_horizon)
 
     def _predicted_clearance(self, es: EnvState, bodies: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """(statically free, steps clear of pedestrians, pedestrian clearance), each (C,), for twists bodies (C, 3).
+        """(statically free, steps clear of pedestrians, pedestrian clearance), each (C,), for twists bodies (C, 3):
+        the oracle source (privileged, D13: it reads es.scene and es.peds; `safety.scan_clearance` is the scan's).
 
         Statically free: the pose predicted after dt is inside the arena and off static geometry by
         robot_radius + safety_margin. "stop" checks pedestrians' current discs at that pose (D6);
@@ -357,12 +374,7 @@ class NavEnv(Env):
         """
         p = self.params
         need = p.robot_radius + p.safety_margin
-        twist = bodies.T  # (3, C): candidates on the minor axis (see scene.pick_best).
-        pose = kinematics.integrate(jnp.broadcast_to(es.pose[:, None], twist.shape), twist, p.dt)
-        poses = [pose]
-        for _ in range(1, p.safety_horizon):
-            poses.append(kinematics.integrate(poses[-1], twist, p.dt))
-        px, py = jnp.stack([q[0] for q in poses]), jnp.stack([q[1] for q in poses])  # (H, C)
+        pose, px, py = safety.predicted_poses(es.pose, bodies, p)  # (3, C), (H, C), (H, C)
         free = inside_bounds(es.scene, pose[:2].T, need) & (static_clearance_xy(es.scene, pose[0], pose[1]) >= need)
         dt = p.dt if p.safety_fallback == "evade" else None
         clear = jax.lax.cummin(ped_clearance_ahead(es.peds, px, py, p.ped_radius, dt), axis=0)  # (H, C)
@@ -383,29 +395,18 @@ class NavEnv(Env):
 
     def _filter(self, es: EnvState, body: jax.Array, wheels: jax.Array
                 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-        """`safety_filter` and a fourth flag (): the policy's twist was unsafe, and kept as the best candidate."""
+        """`safety_filter` and a fourth flag (): the policy's twist was unsafe, and kept as the best candidate.
+
+        The decision reads `EnvParams.safety_source`: the oracle (`_predicted_clearance`) or the scans
+        (`safety.scan_clearance`: the current and previous scan, their odometry poses, the twists); one
+        rule (`safety.select_twist`) picks the executed twist for both.
+        """
         p = self.params
-        zero = jnp.zeros(3, jnp.float32)
-        if p.safety_fallback == "stop":
-            candidates = [(body, wheels)]
-        else:  # A unicycle's only translation is straight ahead.
-            angles = 2.0 * np.pi * np.arange(EVADE_DIRECTIONS if p.action_mode == "omni" else 1) / EVADE_DIRECTIONS
-            candidates = [(body, wheels), (zero, zero)] + [
-                kinematics.execute(jnp.asarray([np.cos(a), np.sin(a), 0.0][: p.action_size], jnp.float32), p)
-                for a in angles]
+        if p.safety_source == "scan":
+            return safety.scan_filter(es.lidar, es.scan_prev, es.pose, es.pose_prev, body, wheels, p)
+        candidates = safety.candidate_twists(body, wheels, p)
         free, steps, clear = self._predicted_clearance(es, jnp.stack([b for b, _ in candidates]))
-        safe = free[0] & (steps[0] == p.safety_horizon)
-        if p.safety_fallback == "stop":
-            return jnp.where(safe, body, 0.0), jnp.where(safe, wheels, 0.0), ~safe, jnp.zeros((), bool)
-        best_s, best_c, best_b, best_w, kept = jnp.int32(0), jnp.float32(-FAR), zero, zero, jnp.zeros((), bool)
-        # The policy's own twist first (kept on ties); with a horizon of 1 it never qualifies.
-        for i, (b, w) in enumerate(candidates):
-            s, c = steps[i], clear[i]
-            better = free[i] & (s >= 1) & ((s > best_s) | ((s == best_s) & (c > best_c)))
-            best_s, best_c = jnp.where(better, s, best_s), jnp.where(better, c, best_c)
-            best_b, best_w = jnp.where(better, b, best_b), jnp.where(better, w, best_w)
-            kept = jnp.where(better, i == 0, kept)  # The policy's own twist is the best there is.
-        return jnp.where(safe, body, best_b), jnp.where(safe, wheels, best_w), ~safe & ~kept, ~safe & kept
+        return safety.select_twist(candidates, free, steps, clear, p)
 
     def _respawn(self, seed: jax.Array, scenario: ScenarioData, coefs: RewardCoefs, scan: bool = True,
                  key: jax.Array | None = None) -> EnvState:
@@ -422,9 +423,12 @@ class NavEnv(Env):
         peds = pedestrians.init(k_peds, scene, scenario, p.max_peds, p.ped_radius)
         pose = sample_pose(k_pose, scene, peds, p)
         goal = sample_goal(k_goal, scene, pose[:2], p)
+        noise = jnp.zeros((0,), jnp.float32)
+        if p.realistic:  # Drawn from its own seed (a sixth split): the five above stay as they were.
+            noise = sensors.levels(fastrand.split(seed, 6)[5], p.sensor_randomize)
         if scan:
-            ranges = lidar.scan(scene, pose[:2], pose[2], p.num_beams, p.max_range, peds, p.ped_radius,
-                                p.lidar_noise_std, k_noise)
+            ranges = self._read(lidar.scan(scene, pose[:2], pose[2], p.num_beams, p.max_range, peds, p.ped_radius,
+                                           p.lidar_noise_std, k_noise), k_noise, noise)
         else:
             ranges = jnp.full((p.num_beams,), p.max_range, jnp.float32)
         z3 = jnp.zeros(3, jnp.float32)
@@ -432,7 +436,10 @@ class NavEnv(Env):
         if p.lidar_history:
             hist = jnp.broadcast_to(observation.pooled(ranges, p), (p.lidar_history, p.lidar_obs_size))
         G = p.path_grid if p.path_hint else 0
-        return EnvState(lidar_hist=hist, path_field=jnp.zeros((G, G), jnp.float32), pose=pose, twist=z3, wheel_speeds=z3, goal=goal, d0=jnp.linalg.norm(goal - pose[:2]),
+        hb = p.num_beams if p.scan_history else 0
+        return EnvState(scan_prev=ranges[:hb], pose_prev=pose[:3 if hb else 0],
+                        pending=jnp.zeros((p.action_size if p.realistic else 0,), jnp.float32), sensor_noise=noise,
+                        lidar_hist=hist, path_field=jnp.zeros((G, G), jnp.float32), pose=pose, twist=z3, wheel_speeds=z3, goal=goal, d0=jnp.linalg.norm(goal - pose[:2]),
                         start=pose[:2], t=jnp.zeros((), jnp.int32), collided=jnp.zeros((), bool), lidar=ranges,
                         scene=scene, peds=peds, scenario=scenario, coefs=coefs, key=key_state)
 

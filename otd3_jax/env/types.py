@@ -19,6 +19,8 @@ PED_MODELS = ("random_walk", "social_force")
 # EnvParams.ped_model "mixed": both models compiled, each env copy walks by its ScenarioData.ped_model.
 PED_MODEL_CHOICES = (*PED_MODELS, "mixed")
 SAFETY_FALLBACKS = ("stop", "evade")
+SAFETY_SOURCES = ("oracle", "scan")  # D13: the filter reads the simulator's truth, or the robot's scans.
+SENSOR_MODELS = ("ideal", "realistic")  # D14, `otd3_jax.env.sensors`.
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +64,17 @@ class EnvParams:
     # holding the twist. 1 = the next pose only. An action that is not clear over the whole horizon
     # is replaced by the candidate (itself included) that stays clear longest, then farthest.
     safety_horizon: int = 1
+    # What the filter's decision reads (D13): "oracle" (privileged: the scene's geometry and the
+    # pedestrians' true positions and velocities) or "scan" (the robot's current and previous lidar
+    # scans, its twist and odometry only; `otd3_jax.env.safety`).
+    safety_source: str = "oracle"
+    # Sensors (D14, `otd3_jax.env.sensors`): "ideal" (noise-free, every beam returns, an action acts
+    # at once) or "realistic" (range noise, dropped beams, spurious short returns, odometry velocity
+    # noise, the action executed one step late).
+    sensors: str = "ideal"
+    # realistic only: each respawn draws every noise level uniformly in [0, 2 x nominal] (data, one
+    # program), so that a policy trains over a range of sensors.
+    sensor_randomize: bool = False
     # Path hint (not in the paper; see `planner`): observe, and be rewarded along, the direction of a
     # free path to the goal from a geodesic distance field over a path_grid x path_grid grid of the
     # static map, looking up to path_lookahead cells ahead. Goal-dependent: rules out HER.
@@ -128,6 +141,12 @@ class EnvParams:
             raise ValueError(f"EnvParams.action_mode={self.action_mode!r}: must be one of {ACTION_MODES}")
         if self.safety_fallback not in SAFETY_FALLBACKS:
             raise ValueError(f"EnvParams.safety_fallback={self.safety_fallback!r}: must be one of {SAFETY_FALLBACKS}")
+        if self.safety_source not in SAFETY_SOURCES:
+            raise ValueError(f"EnvParams.safety_source={self.safety_source!r}: must be one of {SAFETY_SOURCES}")
+        if self.sensors not in SENSOR_MODELS:
+            raise ValueError(f"EnvParams.sensors={self.sensors!r}: must be one of {SENSOR_MODELS}")
+        if self.sensor_randomize and self.sensors != "realistic":
+            raise ValueError(f"EnvParams.sensor_randomize=True needs sensors='realistic' (got {self.sensors!r})")
         if self.safety_horizon > 1 and self.safety_fallback != "evade":
             raise ValueError(f"EnvParams.safety_horizon={self.safety_horizon} needs safety_fallback='evade' "
                              f"(got {self.safety_fallback!r}); 'stop' checks the next pose only")
@@ -142,6 +161,15 @@ class EnvParams:
     def episode_steps(self) -> int:
         """Actions per episode before truncation: `max_episode_steps` or round(episode_time/dt)."""
         return self.max_episode_steps or max(1, round(self.episode_time / self.dt))
+
+    @property
+    def scan_history(self) -> bool:
+        """Whether the state keeps the previous raw scan and its pose (the scan-only filter needs them)."""
+        return self.safety_filter and self.safety_source == "scan"
+
+    @property
+    def realistic(self) -> bool:
+        return self.sensors == "realistic"
 
     @property
     def action_size(self) -> int:
@@ -225,7 +253,7 @@ class EnvState:
     """Everything that changes during an episode, for one env copy."""
 
     pose: jax.Array  # (3,): x, y, heading.
-    twist: jax.Array  # (3,): executed world-frame velocity vx, vy, omega.
+    twist: jax.Array  # (3,): executed world-frame velocity vx, vy, omega, as odometry measures it (realistic: noisy).
     wheel_speeds: jax.Array  # (3,) rad/s.
     goal: jax.Array  # (2,)
     d0: jax.Array  # () goal distance when the episode began.
@@ -235,6 +263,12 @@ class EnvState:
     lidar: jax.Array  # (num_beams,) last raw scan.
     lidar_hist: jax.Array  # (lidar_history, lidar_obs_size) previous pooled scans (m), newest first.
     path_field: jax.Array  # (path_grid, path_grid) path lengths to the goal (m), or (0, 0) without path_hint.
+    # The scan-only filter's memory (EnvParams.scan_history; else (0,)): the previous raw scan and the
+    # odometry pose it was taken at, as a robot's driver keeps them.
+    scan_prev: jax.Array  # (num_beams,) or (0,)
+    pose_prev: jax.Array  # (3,) or (0,)
+    pending: jax.Array  # (action_size,) the action executed at the next step (realistic: latency), or (0,).
+    sensor_noise: jax.Array  # (sensors.NUM_LEVELS,) this episode's noise levels (realistic), or (0,).
     scene: Scene
     peds: Pedestrians
     scenario: ScenarioData

@@ -41,6 +41,11 @@ class EnvConfig:
     safety_margin: float = 0.05
     safety_fallback: str = "stop"  # D6 stop (hold pose, the paper) | evade (step away from pedestrians).
     safety_horizon: int = 1  # evade: actions of look-ahead at pedestrians (1 = the next pose only).
+    # What the filter reads (D13): oracle (privileged: the simulator's geometry and pedestrians) |
+    # scan (the robot's current and previous lidar scans, own twist and odometry; `env.safety`).
+    safety_source: str = "oracle"
+    sensors: str = "ideal"  # D14 ideal | realistic (noise, dropped and spurious beams, latency; `env.sensors`).
+    sensor_randomize: bool = False  # realistic: noise levels drawn in [0, 2 x nominal] at every respawn.
     # Not in the paper: observe and follow the direction of a free path to the goal (a geodesic field
     # over a path_grid^2 grid of the static map, `otd3_jax.env.planner`). Needs her.strategy=none.
     path_hint: bool = False
@@ -268,6 +273,12 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("eval_steps", cfg.eval_steps >= 0, ">= 0", cfg.eval_steps)
     _check("checkpoint_every", cfg.checkpoint_every >= 0, ">= 0", cfg.checkpoint_every)
     _check("keep_checkpoints", cfg.keep_checkpoints >= 0, ">= 0 (0 keeps all)", cfg.keep_checkpoints)
+    from otd3_jax.env.types import SAFETY_SOURCES, SENSOR_MODELS
+
+    _check("env.safety_source", cfg.env.safety_source in SAFETY_SOURCES, f"one of {SAFETY_SOURCES}", cfg.env.safety_source)
+    _check("env.sensors", cfg.env.sensors in SENSOR_MODELS, f"one of {SENSOR_MODELS}", cfg.env.sensors)
+    _check("env.sensor_randomize", not cfg.env.sensor_randomize or cfg.env.sensors == "realistic",
+           f"false unless env.sensors='realistic' (got sensors={cfg.env.sensors!r})", cfg.env.sensor_randomize)
     L = cfg.learner
     _check("learner.hidden", len(L.hidden) >= 1 and all(h >= 1 for h in L.hidden), "a non-empty list of widths >= 1", L.hidden)
     _check("learner.batch_size", L.batch_size >= 1, ">= 1", L.batch_size)

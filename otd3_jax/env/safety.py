@@ -1,0 +1,187 @@
+"""The safety filter's parts that do not read the simulator (docs/method.md D6, D13).
+
+Two sources decide whether a twist is safe (`EnvParams.safety_source`):
+
+- `oracle` (privileged, D13): `NavEnv._predicted_clearance` reads the scene's geometry and the
+  pedestrians' true positions and velocities (`es.scene`, `es.peds`).
+- `scan`: `scan_clearance` below, a pure function of what a robot holds: its current lidar scan,
+  the previous scan and the odometry poses both were taken at, and the candidate twists. Nothing of
+  the scene or the pedestrians is an argument, so nothing of them can leak in.
+
+Both give the same three numbers per candidate twist (statically free, actions clear, clearance),
+and one rule, `select_twist`, turns them into the executed twist: the candidates are the policy's
+twist, zero and (evade) `EVADE_DIRECTIONS` full-speed body-frame translations (`candidate_twists`).
+
+The scan source (choices written down in docs/method.md, D6):
+- Returns are points: beam i at range r_i < max_range is the point at r_i along its beam from the
+  odometry pose. Returns inside the robot's own disc (r < robot_radius) are self-hits and dropped.
+- Motion is a per-sector range rate: the previous scan's returns are moved into the current
+  robot frame by the two odometry poses (ego-motion compensation) and min-pooled into the
+  observation's sectors; a sector's rate is (now - before) / dt. A change larger than
+  GATE_SPEED * dt + TOLERANCE is an occlusion change (something came into or left the sector),
+  not motion, and gives rate 0. Returns are predicted to close in along their beam at their
+  sector's closing speed (rates > 0 count as 0: a receding return is treated as standing still).
+- A return much shorter than anything its sector held in the previous scan (by more than the same
+  gate) is unconfirmed and ignored for that step: a spurious short return does not repeat, a real
+  object is confirmed one scan later.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from otd3_jax.env import kinematics, lidar
+from otd3_jax.env.scene import FAR
+from otd3_jax.env.types import EnvParams
+
+EVADE_DIRECTIONS = 8  # Candidate escape translations of the "evade" safety fallback.
+# Range changes of a sector between two scans faster than this (m/s) are occlusion changes, not
+# motion: pedestrians here walk at most 1.3 m/s (social force caps speed at 1.3x a preferred speed
+# of at most 1.0 m/s, `procgen-fast`); the robot's own motion is compensated by odometry.
+GATE_SPEED = 2.0
+TOLERANCE = 0.1  # m added to the gate: range noise (realistic sensors: ~0.03 m at 2 m).
+
+
+def candidate_twists(body: jax.Array, wheels: jax.Array, params: EnvParams) -> list[tuple[jax.Array, jax.Array]]:
+    """The filter's candidates [(body (3,), wheels (3,)), ...]: the policy's twist first; with evade
+    also zero and EVADE_DIRECTIONS full-speed body-frame translations (a unicycle: straight ahead)."""
+    if params.safety_fallback == "stop":
+        return [(body, wheels)]
+    zero = jnp.zeros(3, jnp.float32)
+    angles = 2.0 * np.pi * np.arange(EVADE_DIRECTIONS if params.action_mode == "omni" else 1) / EVADE_DIRECTIONS
+    return [(body, wheels), (zero, zero)] + [
+        kinematics.execute(jnp.asarray([np.cos(a), np.sin(a), 0.0][: params.action_size], jnp.float32), params)
+        for a in angles]
+
+
+def predicted_poses(pose: jax.Array, bodies: jax.Array, params: EnvParams) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(pose after dt (3, C), px (H, C), py (H, C)): each candidate twist bodies (C, 3) held for the
+    safety_horizon H actions from `pose` (3,). Candidates lie on the minor axis (see scene.pick_best)."""
+    twist = bodies.T  # (3, C)
+    first = kinematics.integrate(jnp.broadcast_to(pose[:, None], twist.shape), twist, params.dt)
+    poses = [first]
+    for _ in range(1, params.safety_horizon):
+        poses.append(kinematics.integrate(poses[-1], twist, params.dt))
+    return first, jnp.stack([q[0] for q in poses]), jnp.stack([q[1] for q in poses])
+
+
+def select_twist(candidates: list[tuple[jax.Array, jax.Array]], free: jax.Array, steps: jax.Array,
+                 clear: jax.Array, params: EnvParams) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """(body (3,), wheels (3,), overridden (), unsafe_kept ()): the executed twist, whichever source
+    measured free, steps and clear (each (C,), `NavEnv._predicted_clearance` or `scan_clearance`).
+
+    The policy's twist (candidates[0]) is executed when it is free and clear for the whole horizon.
+    Otherwise "stop" executes zero; "evade" the best candidate that is free and clear for at least
+    one action: clear for most actions, then farthest (the policy's own twist first, kept on ties;
+    unsafe_kept flags that case); zero when none is. With a horizon of 1 the policy's own unsafe
+    twist never qualifies.
+    """
+    body, wheels = candidates[0]
+    safe = free[0] & (steps[0] == params.safety_horizon)
+    if params.safety_fallback == "stop":
+        return jnp.where(safe, body, 0.0), jnp.where(safe, wheels, 0.0), ~safe, jnp.zeros((), bool)
+    zero = jnp.zeros(3, jnp.float32)
+    best_s, best_c, best_b, best_w, kept = jnp.int32(0), jnp.float32(-FAR), zero, zero, jnp.zeros((), bool)
+    for i, (b, w) in enumerate(candidates):
+        s, c = steps[i], clear[i]
+        better = free[i] & (s >= 1) & ((s > best_s) | ((s == best_s) & (c > best_c)))
+        best_s, best_c = jnp.where(better, s, best_s), jnp.where(better, c, best_c)
+        best_b, best_w = jnp.where(better, b, best_b), jnp.where(better, w, best_w)
+        kept = jnp.where(better, i == 0, kept)  # The policy's own twist is the best there is.
+    return jnp.where(safe, body, best_b), jnp.where(safe, wheels, best_w), ~safe & ~kept, ~safe & kept
+
+
+def sectors(params: EnvParams) -> int:
+    """Sectors of the range rate: the observation's (obs_bins), or every beam when it observes raw beams."""
+    return params.obs_bins or params.num_beams
+
+
+def previous_in_frame(prev_ranges: jax.Array, prev_pose: jax.Array, pose: jax.Array,
+                      params: EnvParams) -> jax.Array:
+    """The previous scan (num_beams,) taken at prev_pose (3,), seen from `pose` (3,): its returns moved
+    into the current robot frame and min-pooled into `sectors(params)` sectors, (S,) m (max_range
+    where none falls)."""
+    n, s_count, rmax = params.num_beams, sectors(params), params.max_range
+    ang = jnp.asarray(lidar.beam_angles(n), jnp.float32)
+    hit = prev_ranges < rmax
+    wx = prev_pose[0] + prev_ranges * jnp.cos(prev_pose[2] + ang)
+    wy = prev_pose[1] + prev_ranges * jnp.sin(prev_pose[2] + ang)
+    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+    dx, dy = wx - pose[0], wy - pose[1]
+    lx, ly = c * dx + s * dy, c * dy - s * dx
+    rho = jnp.sqrt(lx * lx + ly * ly)
+    bearing = jnp.arctan2(ly, lx) % (2.0 * np.pi)
+    sector = jnp.minimum(jnp.floor(bearing * (s_count / (2.0 * np.pi))).astype(jnp.int32), s_count - 1)
+    member = (sector[None, :] == jnp.arange(s_count, dtype=jnp.int32)[:, None]) & hit[None, :]  # (S, num_beams)
+    return jnp.min(jnp.where(member, rho[None, :], rmax), axis=1)
+
+
+def scan_motion(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, prev_pose: jax.Array,
+                params: EnvParams) -> tuple[jax.Array, jax.Array]:
+    """(closing rate per beam (num_beams,) m/s, <= 0; confirmed (num_beams,) bool): which of the
+    current returns count as obstacles and how fast they come nearer, from the two scans and poses."""
+    n, s_count = params.num_beams, sectors(params)
+    before = previous_in_frame(prev_ranges, prev_pose, pose, params)  # (S,)
+    now = lidar.pool_sectors(ranges, s_count) if s_count < n else ranges
+    gate = GATE_SPEED * params.dt + TOLERANCE
+    jump = now - before
+    rate = jnp.where(jnp.abs(jump) <= gate, jnp.minimum(jump, 0.0) / params.dt, 0.0)  # (S,)
+    per_beam = n // s_count
+    confirmed = (ranges < params.max_range) & (ranges >= params.robot_radius) & (
+        ranges >= jnp.repeat(before, per_beam) - gate)
+    return jnp.repeat(rate, per_beam), confirmed
+
+
+def scan_clearance(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, prev_pose: jax.Array,
+                   bodies: jax.Array, params: EnvParams) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(free, steps clear, clearance), each (C,), for candidate twists bodies (C, 3), from the scans alone.
+
+    Args:
+      ranges: (num_beams,) the current scan (m), taken at `pose`.
+      prev_ranges: (num_beams,) the previous scan (m), taken at `prev_pose` (equal to the current
+        scan and pose right after a reset: nothing moves).
+      pose, prev_pose: (3,) odometry poses x, y, heading of the two scans.
+      bodies: (C, 3) body twists, each held for safety_horizon actions.
+    Returns:
+      free: the pose after dt keeps robot_radius + safety_margin from every confirmed return as it is
+      now; steps: the leading actions (0..H) with that margin kept from the returns where "evade"
+      predicts them (after k * dt, moving along their beams at their sector's closing rate; the first
+      action also from where they are now; "stop": now only); clearance: the smallest over the horizon.
+    """
+    p = params
+    need = p.robot_radius + p.safety_margin
+    first, px, py = predicted_poses(pose, bodies, p)
+    rate, confirmed = scan_motion(ranges, prev_ranges, pose, prev_pose, p)
+    ang = pose[2] + jnp.asarray(lidar.beam_angles(p.num_beams), jnp.float32)
+    cos_a, sin_a = jnp.cos(ang), jnp.sin(ang)
+
+    def gap2(qx, qy, rng):  # Smallest squared distance from points (...) to the returns at ranges rng (num_beams,).
+        wx, wy = pose[0] + rng * cos_a, pose[1] + rng * sin_a
+        d2 = (qx[..., None] - wx) ** 2 + (qy[..., None] - wy) ** 2
+        return jnp.min(jnp.where(confirmed, d2, FAR), axis=-1)
+
+    now = gap2(first[0], first[1], ranges)  # (C,) squared
+    free = jnp.sqrt(now) >= need
+    if p.safety_fallback == "evade":
+        ahead = jnp.arange(1, p.safety_horizon + 1, dtype=jnp.float32)[:, None] * p.dt  # (H, 1)
+        rng = jnp.maximum(ranges[None, :] + rate[None, :] * ahead, 0.0)  # (H, num_beams)
+        rows = jax.vmap(gap2)(px, py, rng)  # (H, C)
+        rows = rows.at[0].min(now)
+    else:
+        rows = now[None]
+    clear = jnp.sqrt(jax.lax.cummin(rows, axis=0))  # (H, C)
+    return free, jnp.sum(clear >= need, axis=0, dtype=jnp.int32), clear[-1]
+
+
+def scan_filter(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, prev_pose: jax.Array,
+                body: jax.Array, wheels: jax.Array, params: EnvParams
+                ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """The scan-only safety filter: (body (3,), wheels (3,), overridden (), unsafe_kept ()) for the
+    policy's executed twist body (3,) with wheel speeds (3,), from the scan history and odometry only
+    (arguments as in `scan_clearance`)."""
+    cands = candidate_twists(body, wheels, params)
+    free, steps, clear = scan_clearance(ranges, prev_ranges, pose, prev_pose, jnp.stack([b for b, _ in cands]),
+                                        params)
+    return select_twist(cands, free, steps, clear, params)
