@@ -307,11 +307,30 @@ class NavEnv(Env):
         return planner.waypoint(es.path_field, es.scene, pose[:2], es.goal, self.params)
 
     def _scan(self, es: EnvState, key: jax.Array, fence: bool = True) -> jax.Array:
-        """The lidar scan (num_beams,) from es's pose, scene and pedestrians (realistic: as the sensor reads it)."""
+        """The lidar scan (num_beams,) from es's pose, scene and pedestrians (realistic: as the sensor reads it).
+
+        With `_reads_twice`: (2, num_beams), the reading and a second, independent reading of the same
+        ranges (see `_reads_twice`).
+        """
         p = self.params
         ranges = lidar.scan(es.scene, es.pose[:2], es.pose[2], p.num_beams, p.max_range, es.peds, p.ped_radius,
                             p.lidar_noise_std, key, fence)
-        return self._read(ranges, key, es.sensor_noise)
+        return self._readings(ranges, key, es.sensor_noise)
+
+    @property
+    def _reads_twice(self) -> bool:
+        """Whether a fresh scan history (a respawn) needs a second reading as its previous scan: with
+        realistic sensors the scan-only filter confirms a return only when the previous scan had it, so
+        the previous scan of a robot that has just been placed (standing) must be an independent reading,
+        not the same one, or its spurious returns would count."""
+        return self.params.scan_history and self.params.realistic
+
+    def _readings(self, ranges: jax.Array, key: jax.Array, noise: jax.Array) -> jax.Array:
+        """`_read` of true ranges (num_beams,), or with `_reads_twice` two independent readings (2, num_beams)."""
+        first = self._read(ranges, key, noise)
+        if not self._reads_twice:
+            return first
+        return jnp.stack([first, sensors.corrupt_scan(ranges, fastrand.split(key, 3)[2], noise, self.params.max_range)])
 
     def _read(self, ranges: jax.Array, key: jax.Array, noise: jax.Array) -> jax.Array:
         """The sensor's reading (num_beams,) of true ranges: themselves (ideal), or corrupted (realistic, D14)."""
@@ -329,6 +348,7 @@ class NavEnv(Env):
         # One scan serves both the transition and the next state: unless the robot collided, both
         # have the same pose, scene and pedestrians.
         ranges = self._scan(nxt, adv["k_noise"]) if ranges is None else ranges
+        ranges, again = (ranges[0], ranges[1]) if self._reads_twice else (ranges, ranges)
         aim, length = self._guide(es, stepped.pose)
         r, _ = compute_reward(stepped.pose, stepped.twist, jnp.min(ranges), es.goal, es.d0, collided, es.coefs,
                               p.robot_radius, p.v_max, p.goal_radius, aim, length)
@@ -339,7 +359,7 @@ class NavEnv(Env):
             nxt = nxt.replace(lidar_hist=jnp.where(collided, fresh, hist))
         nxt = nxt.replace(lidar=ranges)
         if p.scan_history:  # The scan this step started from, and its pose, become the previous one.
-            nxt = nxt.replace(scan_prev=jnp.where(collided, ranges, es.lidar),
+            nxt = nxt.replace(scan_prev=jnp.where(collided, again, es.lidar),
                               pose_prev=jnp.where(collided, nxt.pose, es.pose))
         last_obs = self._observe(stepped.replace(lidar=jnp.where(collided, es.lidar, ranges), lidar_hist=hist),
                                  None if aim is None else observation.guide_features(stepped.pose, aim, length))
@@ -427,17 +447,18 @@ class NavEnv(Env):
         if p.realistic:  # Drawn from its own seed (a sixth split): the five above stay as they were.
             noise = sensors.levels(fastrand.split(seed, 6)[5], p.sensor_randomize)
         if scan:
-            ranges = self._read(lidar.scan(scene, pose[:2], pose[2], p.num_beams, p.max_range, peds, p.ped_radius,
-                                           p.lidar_noise_std, k_noise), k_noise, noise)
+            ranges = self._readings(lidar.scan(scene, pose[:2], pose[2], p.num_beams, p.max_range, peds,
+                                               p.ped_radius, p.lidar_noise_std, k_noise), k_noise, noise)
         else:
-            ranges = jnp.full((p.num_beams,), p.max_range, jnp.float32)
+            ranges = jnp.full((2, p.num_beams) if self._reads_twice else (p.num_beams,), p.max_range, jnp.float32)
+        ranges, before = (ranges[0], ranges[1]) if self._reads_twice else (ranges, ranges)
         z3 = jnp.zeros(3, jnp.float32)
         hist = jnp.zeros((0, p.lidar_obs_size), jnp.float32)
         if p.lidar_history:
             hist = jnp.broadcast_to(observation.pooled(ranges, p), (p.lidar_history, p.lidar_obs_size))
         G = p.path_grid if p.path_hint else 0
         hb = p.num_beams if p.scan_history else 0
-        return EnvState(scan_prev=ranges[:hb], pose_prev=pose[:3 if hb else 0],
+        return EnvState(scan_prev=before[:hb], pose_prev=pose[:3 if hb else 0],
                         pending=jnp.zeros((p.action_size if p.realistic else 0,), jnp.float32), sensor_noise=noise,
                         lidar_hist=hist, path_field=jnp.zeros((G, G), jnp.float32), pose=pose, twist=z3, wheel_speeds=z3, goal=goal, d0=jnp.linalg.norm(goal - pose[:2]),
                         start=pose[:2], t=jnp.zeros((), jnp.int32), collided=jnp.zeros((), bool), lidar=ranges,

@@ -1,0 +1,311 @@
+"""The scan-only safety filter (`otd3_jax.env.safety`, docs/method.md D6, D13) and realistic sensors (D14).
+
+The scan filter's arguments are the scan history, the twist and the odometry: the tests show that
+the pedestrians' true state cannot change a decision, that a pedestrian walking at the robot is seen
+in the scans and evaded before contact, that a wall ahead is stopped for, and that the env's batched
+step stays `vmap(step)` bit for bit with the scan filter and realistic sensors on.
+"""
+
+from __future__ import annotations
+
+import inspect
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import trees_bitwise_equal
+from otd3_jax.env import kinematics, lidar, make, safety, sensors
+from otd3_jax.env.scene import make_scene
+from otd3_jax.env.types import EnvParams
+
+SCAN = dict(safety_filter=True, safety_source="scan", safety_fallback="evade", safety_horizon=4)
+ARENA = [(0, 0, 8, 0), (8, 0, 8, 8), (8, 8, 0, 8), (0, 8, 0, 0)]
+
+
+def wheels_of(body, p):
+    """Wheel speeds (3,) of an executable body twist (3,)."""
+    return kinematics.inverse_kinematics(body, p)
+
+
+def bare_scene(p: EnvParams, circles=()):
+    """The 8 m x 8 m arena's walls (and discs), in p's padded shapes."""
+    sc = make_scene(circles=circles, segments=ARENA, bounds=(0, 0, 8, 8), max_segments=p.max_segments,
+                    max_circles=p.max_circles)
+    return sc.replace(arena_walls=True, boxes=jnp.zeros((p.max_boxes, 4)), box_mask=jnp.zeros((p.max_boxes,), bool))
+
+
+@pytest.fixture(scope="module")
+def scan_env():
+    return make("train-crowded", **SCAN)
+
+
+@pytest.fixture(scope="module")
+def scan_step(scan_env):
+    return jax.jit(jax.vmap(scan_env.step))
+
+
+@pytest.fixture(scope="module")
+def scan_start(scan_env):
+    return jax.jit(jax.vmap(scan_env.reset))(jax.random.split(jax.random.PRNGKey(0), 8))
+
+
+def rescanned(env, es):
+    """es (one copy) with its scan taken again in its own scene, and the previous scan the same."""
+    p = env.params
+    r = lidar.scan(es.scene, es.pose[:2], es.pose[2], p.num_beams, p.max_range, es.peds, p.ped_radius)
+    return es.replace(lidar=r, scan_prev=r, pose_prev=es.pose)
+
+
+# ------------------------------------------------------------------ structure: nothing but the sensors
+def test_scan_filter_takes_only_scans_twist_and_odometry():
+    args = list(inspect.signature(safety.scan_clearance).parameters)
+    assert args == ["ranges", "prev_ranges", "pose", "prev_pose", "bodies", "params"]
+    assert list(inspect.signature(safety.scan_filter).parameters) == [
+        "ranges", "prev_ranges", "pose", "prev_pose", "body", "wheels", "params"]
+
+
+def test_moving_pedestrians_without_changing_the_scans_changes_no_decision(scan_start):
+    """The scan filter's decisions on 8 states x 6 twists are bitwise the same when every pedestrian is
+    moved (or removed) and the scans are kept; the oracle's change (so the check can fail)."""
+    env_scan = make("train-crowded", **SCAN)
+    env_oracle = make("train-crowded", **{**SCAN, "safety_source": "oracle"})
+    filt = {n: jax.jit(jax.vmap(lambda es, b, e=e: e._filter(es, b, wheels_of(b, e.params)), in_axes=(None, 0)))
+            for n, e in (("scan", env_scan), ("oracle", env_oracle))}
+    rng = np.random.default_rng(0)
+    bodies = jnp.asarray(rng.uniform(-1, 1, (6, 3)) * [0.3, 0.3, 1.0], jnp.float32)
+    oracle_changed = 0
+    for i in range(8):
+        es = jax.tree.map(lambda x: x[i], scan_start.pipeline_state)
+        # Pedestrians right next to the robot: the oracle sees them, the scans taken before do not.
+        near = es.pose[:2] + jnp.asarray(rng.uniform(-0.6, 0.6, es.peds.pos.shape), jnp.float32)
+        moved = es.replace(peds=es.peds.replace(pos=near, vel=jnp.asarray(rng.uniform(-1, 1, near.shape), jnp.float32),
+                                                mask=jnp.ones_like(es.peds.mask)))
+        gone = es.replace(peds=es.peds.replace(mask=jnp.zeros_like(es.peds.mask)))
+        ref = filt["scan"](es, bodies)
+        assert trees_bitwise_equal(ref, filt["scan"](moved, bodies))
+        assert trees_bitwise_equal(ref, filt["scan"](gone, bodies))
+        oracle_changed += not trees_bitwise_equal(filt["oracle"](es, bodies), filt["oracle"](moved, bodies))
+    assert oracle_changed >= 4
+
+
+# ------------------------------------------------------------------ behaviour, on the filter itself
+def test_scan_filter_evades_a_pedestrian_seen_walking_in_two_scans():
+    """A pedestrian 1 m (rim) off is let be while it stands, and evaded, away from it, once two scans show it
+    walking at the robot at 0.6 m/s and 0.5 m off (it would reach the margin within the 4-action horizon)."""
+    p = make("eval-2", **SCAN).params
+    scene = bare_scene(p)
+    pose = jnp.array([4.0, 4.0, 0.3])
+
+    def scan_with_ped(x):
+        peds = make("eval-2").reset(jax.random.PRNGKey(0)).pipeline_state.peds
+        peds = peds.replace(pos=jnp.zeros_like(peds.pos).at[0].set([x, 4.0]), mask=jnp.arange(peds.mask.shape[0]) < 1)
+        return lidar.scan(scene, pose[:2], pose[2], p.num_beams, p.max_range, peds, p.ped_radius)
+
+    f = jax.jit(lambda r, rp, b: safety.scan_filter(r, rp, pose, pose, b, wheels_of(b, p), p))
+    zero = jnp.zeros(3)
+    b, _, over, _ = f(scan_with_ped(5.45), scan_with_ped(5.45), zero)
+    assert not bool(over) and np.allclose(b, 0.0)  # Standing still 1.2 m away: nothing moves.
+    b, _, over, _ = f(scan_with_ped(5.45), scan_with_ped(5.6), zero)
+    assert not bool(over)  # Walking at it, but 1.2 m off: clear for 1 s.
+    b, _, over, _ = f(scan_with_ped(4.75), scan_with_ped(4.75), zero)
+    assert not bool(over)  # 0.5 m off, standing.
+    b, _, over, _ = f(scan_with_ped(4.75), scan_with_ped(4.9), zero)
+    assert bool(over)
+    world = np.asarray(kinematics.body_to_world(b, pose[2]))
+    assert world[0] < -0.3  # Away from it (it comes from +x).
+
+
+@pytest.mark.parametrize("fallback", ["stop", "evade"])
+def test_scan_filter_stops_for_a_wall_ahead(fallback):
+    """Driving at 0.5 m/s straight at a wall: passed while the pose after dt keeps robot_radius +
+    safety_margin (0.25 m) from the returns, replaced once it would not ("stop": by zero), to 1 mm."""
+    p = make("eval-2", safety_filter=True, safety_source="scan", safety_fallback=fallback).params
+    scene = bare_scene(p)
+    body = jnp.array([0.5, 0.0, 0.0])
+    f = jax.jit(lambda r, q: safety.scan_filter(r, r, q, q, body, wheels_of(body, p), p))
+    for x in np.linspace(0.3, 1.5, 49):
+        q = jnp.array([x, 3.0, np.pi])  # Heading -x, at the wall x = 0.
+        r = lidar.scan(scene, q[:2], q[2], p.num_beams, p.max_range)
+        b, w, over, _ = f(r, q)
+        after = x - 0.5 * p.dt
+        if after >= 0.25 + 1e-3:
+            assert not bool(over) and np.allclose(b, body), x
+        elif after < 0.25 - 1e-3:
+            assert bool(over), x
+            if fallback == "stop":
+                assert np.allclose(b, 0.0) and np.allclose(w, 0.0)
+            else:  # Evade: never towards the wall.
+                assert np.asarray(kinematics.body_to_world(b, q[2]))[0] >= -1e-6, (x, b)
+
+
+def test_spurious_short_return_is_unconfirmed_for_one_scan():
+    """A single short return in front of a standing robot, absent from the previous scan, is ignored;
+    seen in both scans (a real object), it stops the robot."""
+    p = make("eval-2", safety_filter=True, safety_source="scan").params
+    q = jnp.array([4.0, 4.0, 0.0])
+    r = lidar.scan(bare_scene(p), q[:2], q[2], p.num_beams, p.max_range)
+    spur = r.at[0].set(0.3)  # Straight ahead, 0.3 m: the pose after dt (0.125 m on) would be 0.175 m from it.
+    body = jnp.array([0.5, 0.0, 0.0])
+    f = jax.jit(lambda r_, rp: safety.scan_filter(r_, rp, q, q, body, wheels_of(body, p), p)[2])
+    assert not bool(f(spur, r)) and bool(f(spur, spur)) and not bool(f(r, r))
+
+
+def test_scan_filter_under_jit_vmap(scan_env, scan_start):
+    p = scan_env.params
+    es = scan_start.pipeline_state
+    bodies = jnp.asarray(np.random.default_rng(1).uniform(-0.5, 0.5, (8, 3)), jnp.float32)
+    wheels = jax.vmap(lambda b: wheels_of(b, p))(bodies)
+    fn = lambda r, rp, q, qp, b, w: safety.scan_filter(r, rp, q, qp, b, w, p)  # noqa: E731
+    batched = jax.jit(jax.vmap(fn))(es.lidar, es.scan_prev, es.pose, es.pose_prev, bodies, wheels)
+    for i in range(8):
+        one = fn(es.lidar[i], es.scan_prev[i], es.pose[i], es.pose_prev[i], bodies[i], wheels[i])
+        for x, y in zip(one, batched):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y[i]), atol=1e-6)
+
+
+# ------------------------------------------------------------------ behaviour, in the env
+def test_pedestrian_walking_at_the_robot_is_evaded_before_contact(scan_env, scan_step, scan_start):
+    """A pedestrian 1.5 m off walking straight through a standing robot (random walk, no heading noise:
+    it ignores the robot) is seen in the scans and evaded: the filter acts, no copy is hit.
+
+    Copies 0-3: head on from +x at 0.6, 0.5, 0.4 and 0.6 m/s; copies 4-7: from +y at the same speeds. (At
+    0.8 m/s and faster, head on, it is hit: with a 1 s horizon the filter acts when the walker is 0.9 m
+    (rim) off, and the robot, at 0.5 m/s, cannot step 0.45 m aside in time; docs/method.md D6.)"""
+    n = 8
+    es = scan_start.pipeline_state
+    speed = jnp.array([0.6, 0.5, 0.4, 0.6] * 2)
+    dirs = jnp.array([[1.0, 0.0]] * 4 + [[0.0, 1.0]] * 4)
+    robot = jnp.array([4.0, 4.0])
+    start = robot + 1.75 * dirs  # Centre 1.75 m off: rim 1.3 m from the robot's rim.
+    pos = jnp.zeros_like(es.peds.pos).at[:, 0].set(start)
+    peds = es.peds.replace(pos=pos, vel=jnp.zeros_like(pos), waypoint=pos.at[:, 0].set(robot - 3.0 * dirs),
+                           pref_speed=jnp.zeros_like(es.peds.pref_speed).at[:, 0].set(speed),
+                           timer=jnp.full_like(es.peds.timer, 100.0), mask=jnp.zeros_like(es.peds.mask).at[:, 0].set(True))
+    scene = jax.vmap(lambda _: bare_scene(scan_env.params))(jnp.arange(n))
+    es = es.replace(pose=jnp.tile(jnp.array([4.0, 4.0, 0.0]), (n, 1)), scene=scene, peds=peds,
+                    goal=jnp.tile(jnp.array([7.0, 7.5]), (n, 1)),
+                    scenario=es.scenario.replace(ped_heading_noise=jnp.zeros(n)))
+    es = jax.vmap(lambda e: rescanned(scan_env, e))(es)
+    st = scan_start.replace(pipeline_state=es)
+    overrides = np.zeros(n)
+    for _ in range(16):  # 4 s: every pedestrian would have walked through the robot's position.
+        st = scan_step(st, jnp.zeros((n, 3)))
+        assert not np.any(np.asarray(st.metrics["ped_collisions"])), st.metrics["ped_collisions"]
+        overrides += np.asarray(st.metrics["overrides"])
+    assert np.all(overrides >= 1)
+    # Standing, each would have been hit: in 4 s the slowest walks 1.6 m of the 1.75 m to the robot's centre,
+    # passing it 0.15 m off (contact below 0.45 m). The robots moved out of the way (aside, or back along it).
+    assert float(speed.min()) * 4.0 > 1.75 - 0.45
+    moved = np.linalg.norm(np.asarray(st.pipeline_state.pose[:, :2] - robot), axis=-1)
+    assert np.all(moved > 0.3), moved
+
+
+def test_scan_filter_in_the_env_keeps_clear_of_walls(scan_env, scan_step, scan_start):
+    """8 copies driving straight at the arena wall for 3 s: evaded (slid along or stopped), never hit."""
+    n = 8
+    es = scan_start.pipeline_state
+    ys = jnp.linspace(1.5, 6.5, n)
+    es = es.replace(pose=jnp.stack([jnp.full(n, 1.0), ys, jnp.full(n, np.pi)], -1),
+                    scene=jax.vmap(lambda _: bare_scene(scan_env.params))(jnp.arange(n)),
+                    peds=es.peds.replace(mask=jnp.zeros_like(es.peds.mask)))
+    es = jax.vmap(lambda e: rescanned(scan_env, e))(es)
+    st = scan_start.replace(pipeline_state=es)
+    over = 0.0
+    for _ in range(12):
+        st = scan_step(st, jnp.tile(jnp.array([1.0, 0.0, 0.0]), (n, 1)))
+        assert not np.any(np.asarray(st.metrics["static_collisions"]))
+        assert np.all(np.asarray(st.pipeline_state.pose[:, 0]) >= 0.25 - 1e-3)
+        over += float(np.sum(st.metrics["overrides"]))
+    assert over >= n
+
+
+def test_bad_safety_source_and_sensors_fail_before_compiling():
+    with pytest.raises(ValueError, match=r"safety_source='lidar': must be one of \('oracle', 'scan'\)"):
+        make("eval-2", safety_source="lidar")
+    with pytest.raises(ValueError, match=r"sensors='noisy': must be one of \('ideal', 'realistic'\)"):
+        make("eval-2", sensors="noisy")
+    with pytest.raises(ValueError, match=r"sensor_randomize=True needs sensors='realistic'"):
+        make("eval-2", sensor_randomize=True)
+
+
+# ------------------------------------------------------------------ realistic sensors (D14)
+def test_corrupt_scan_statistics():
+    """Over 200,000 beams at 2 m: 2 % dropped (read max range), 1 % spurious (shorter than 2 m by more
+    than the noise), the rest with sigma = 0.01 + 1 % x 2 m = 0.03 m; no-return beams stay at max range
+    unless spurious."""
+    n = 200_000
+    true = jnp.full((n,), 2.0, jnp.float32)
+    out = np.asarray(sensors.corrupt_scan(true, jnp.uint32(7), jnp.asarray(sensors.NOMINAL), 3.5))
+    se = lambda q: 4 * np.sqrt(q * (1 - q) / n)  # noqa: E731  (4 standard errors)
+    dropped = out == 3.5
+    assert abs(dropped.mean() - 0.02) < se(0.02)
+    spurious = out < 2.0 - 6 * 0.03
+    assert abs(spurious.mean() - 0.01 * 0.98) < se(0.01) + 1e-4  # (a spurious beam may be dropped, too)
+    rest = out[~dropped & ~spurious]
+    assert abs(rest.mean() - 2.0) < 1e-3 and abs(rest.std() - 0.03) < 0.03 * 0.02
+    far = np.asarray(sensors.corrupt_scan(jnp.full((n,), 3.5), jnp.uint32(8), jnp.asarray(sensors.NOMINAL), 3.5))
+    assert abs((far < 3.5).mean() - 0.01 * 0.98) < se(0.01)
+    assert np.all((out >= 0) & (out <= 3.5))
+
+
+def test_randomised_levels_and_odometry_noise():
+    lv = np.asarray(jax.vmap(lambda s: sensors.levels(s, True))(jnp.arange(20_000, dtype=jnp.uint32)))
+    nominal = sensors.NOMINAL
+    assert np.all((lv >= 0) & (lv <= 2 * nominal + 1e-9))
+    np.testing.assert_allclose(lv.mean(0), nominal, rtol=0.03)
+    np.testing.assert_array_equal(np.asarray(sensors.levels(jnp.uint32(0), False)), nominal)
+    tw = np.asarray(jax.vmap(lambda s: sensors.noisy_twist(jnp.zeros(3), s, jnp.asarray(nominal)))(
+        jnp.arange(20_000, dtype=jnp.uint32)))
+    np.testing.assert_allclose(tw.std(0), [0.02, 0.02, 0.05], rtol=0.05)
+
+
+@pytest.fixture(scope="module")
+def real_env():
+    """Scan filter and realistic, randomised sensors, 6-action episodes; 72 beams keep its two programs small."""
+    return make("train-crowded", num_beams=72, obs_bins=24, sensors="realistic", sensor_randomize=True,
+                max_episode_steps=6, **SCAN)
+
+
+@pytest.fixture(scope="module")
+def real_step(real_env):
+    return jax.jit(jax.vmap(real_env.step))
+
+
+def test_latency_executes_the_previous_action(real_env, real_step):
+    """Realistic sensors: the first step after a reset executes the pending zero action (the robot does
+    not move), the second the first action; each copy draws its own noise levels."""
+    n = 8
+    st = jax.jit(jax.vmap(real_env.reset))(jax.random.split(jax.random.PRNGKey(3), n))
+    es = st.pipeline_state
+    np.testing.assert_array_equal(np.asarray(es.pending), 0.0)
+    assert len({tuple(np.asarray(x).round(6)) for x in es.sensor_noise}) == n
+    es = es.replace(peds=es.peds.replace(mask=jnp.zeros_like(es.peds.mask)))  # Nothing for the filter to see.
+    es = es.replace(pose=es.pose.at[:, :2].set(4.0).at[:, 2].set(0.0),
+                    scene=jax.vmap(lambda _: bare_scene(real_env.params))(jnp.arange(n)))
+    es = jax.vmap(lambda e: rescanned(real_env, e))(es)
+    st = st.replace(pipeline_state=es)
+    step = real_step
+    act = jnp.tile(jnp.array([0.6, 0.0, 0.0]), (n, 1))
+    s1 = step(st, act)
+    np.testing.assert_array_equal(np.asarray(s1.pipeline_state.pose), np.asarray(es.pose))
+    np.testing.assert_array_equal(np.asarray(s1.pipeline_state.pending), np.asarray(act))
+    s2 = step(s1, jnp.zeros((n, 3)))
+    moved = np.asarray(s2.pipeline_state.pose[:, 0] - s1.pipeline_state.pose[:, 0])
+    np.testing.assert_allclose(moved, 0.6 * 0.5 * 0.25, atol=1e-5)
+
+
+def test_step_batch_equals_vmapped_step_with_scan_filter_and_realistic_sensors(real_env, real_step):
+    """Bit for bit over 30 steps of random actions, episode ends (respawns with new noise levels) included."""
+    n, e = 8, real_env
+    st = jax.jit(jax.vmap(e.reset))(jax.random.split(jax.random.PRNGKey(4), n))
+    ref_step, got_step = real_step, jax.jit(lambda s, a: e.step_batch(s, a, chunk=3))
+    rng, ends = np.random.default_rng(4), 0
+    for _ in range(30):
+        a = jnp.asarray(rng.uniform(-1, 1, (n, 3)), jnp.float32)
+        ref, got = ref_step(st, a), got_step(st, a)
+        assert trees_bitwise_equal(ref, got)
+        ends += int(np.sum(ref.done))
+        st = ref
+    assert ends >= n
