@@ -60,6 +60,29 @@ def test_blocked_layout_is_not_solvable():
     assert procgen.solvable(scenarios.ScenarioSpec("door", segments=((4.0, 0.0, 4.0, 3.5), (4.0, 4.5, 4.0, 8.0))).scene())
 
 
+def test_procgen_fast_widens_only_the_pedestrians(training_draws):
+    """`procgen-fast` draws the same geometry and pedestrian counts from a seed, with preferred speeds
+    up to 1.0 m/s (above procgen's 0.7 in some layouts) and about half the layouts by social force;
+    `procgen` and its listed layouts draw as before."""
+    seeds = jax.vmap(procgen.training_seed)(jnp.arange(400, dtype=jnp.uint32) * jnp.uint32(2654435761))
+    bounds = jnp.asarray([0.0, 0.0, 8.0, 8.0])
+    gen = jax.jit(jax.vmap(procgen.generate, in_axes=(0, None, None)))
+    fast, slow = jax.device_get(gen(seeds, bounds, True)), jax.device_get(gen(seeds, bounds, False))
+    plain = jax.device_get(jax.jit(jax.vmap(procgen.generate, in_axes=(0, None)))(seeds, bounds))
+    for k in plain:  # The data flag at False is the generator as it was, bit for bit.
+        np.testing.assert_array_equal(slow[k], plain[k])
+    for k in ("interior", "interior_mask", "discs", "disc_mask", "boxes", "box_mask", "num_peds"):
+        np.testing.assert_array_equal(fast[k], plain[k])
+    top = fast["ped_speed"][:, 1]
+    assert top.max() <= 1.0 + 1e-6 and top.max() > 0.95 and np.mean(top > 0.7) > 0.3
+    assert plain["ped_speed"][:, 1].max() <= 0.7 + 1e-6 and fast["ped_speed"][:, 0].min() >= 0.2 - 1e-6
+    social = lambda g: np.mean(g["ped_model"] == PED_MODELS.index("social_force"))  # noqa: E731
+    assert 0.42 < social(fast) < 0.58 and 0.18 < social(plain) < 0.32
+    spec = scenarios.get_spec("procgen-fast")
+    assert spec.procedural and spec.fast_peds and not scenarios.get_spec("procgen").fast_peds
+    assert all(not s.fast_peds for s in scenarios.get_specs("procgen-dev"))
+
+
 def test_lists_fixed_disjoint_and_solvable():
     """procgen-dev (32) and procgen-test (64): fixed, solvable (checked when built), from disjoint even seeds."""
     dev, test = scenarios.get_specs("procgen-dev"), scenarios.get_specs("procgen-test")

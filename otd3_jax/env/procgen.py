@@ -56,6 +56,12 @@ BOX_SIDE = (0.3, 1.0)
 PED_SPEED_MIN = (0.2, 0.4)  # Range of a layout's lowest preferred speed (m/s) ...
 PED_SPEED_SPAN = (0.1, 0.3)  # ... and of its spread: speeds are drawn in [min, min + span].
 SOCIAL_SHARE = 0.25
+# `procgen-fast` training draws (issue 28: what people do): the lowest preferred speed in [0.2, 0.5] m/s
+# and a spread in [0.2, 0.5], so speeds reach 1.0 m/s, and half the layouts walk by social force.
+# The listed layouts (`procgen-dev`, `procgen-test`) never use these.
+FAST_SPEED_MIN = (0.2, 0.5)
+FAST_SPEED_SPAN = (0.2, 0.5)
+FAST_SOCIAL_SHARE = 0.5
 TRIES = 8  # Candidate centres per disc or box.
 LIST_SEEDS = {"procgen-dev": (1000, 32), "procgen-test": (5000, 64)}  # name: (first index, count).
 
@@ -83,11 +89,13 @@ def _clearance(px, py, segs, mask) -> jax.Array:
     return _min_over_objects(jnp.full(jnp.shape(px), FAR, jnp.float32), point_segment_distance, segs, mask, px, py)
 
 
-def generate(seed: jax.Array, bounds: jax.Array) -> dict:
+def generate(seed: jax.Array, bounds: jax.Array, fast: jax.Array | bool = False) -> dict:
     """One layout from a uint32 seed (pure, jittable).
 
     Args:
       seed: () uint32 (or a JAX key); bounds: (4,) xmin, ymin, xmax, ymax of the arena.
+      fast: () bool (data) or a Python bool: pedestrians drawn as `procgen-fast`'s (FAST_*), from the
+        same random numbers; the geometry is the same either way.
     Returns:
       dict of arrays: interior (MAX_INTERIOR, 4) wall segments and interior_mask (MAX_INTERIOR,);
       discs (MAX_DISCS, 3) x, y, r and disc_mask; boxes (MAX_BOXES, 4) cx, cy, w, h and box_mask;
@@ -168,12 +176,17 @@ def generate(seed: jax.Array, bounds: jax.Array) -> dict:
     # PEDESTRIANS
     speed_min = PED_SPEED_MIN[0] + u[19] * (PED_SPEED_MIN[1] - PED_SPEED_MIN[0])
     span = PED_SPEED_SPAN[0] + u[20] * (PED_SPEED_SPAN[1] - PED_SPEED_SPAN[0])
+    share = SOCIAL_SHARE
+    if fast is not False:  # A Python False (the listed layouts) compiles exactly the draws it always did.
+        speed_min = jnp.where(fast, FAST_SPEED_MIN[0] + u[19] * (FAST_SPEED_MIN[1] - FAST_SPEED_MIN[0]), speed_min)
+        span = jnp.where(fast, FAST_SPEED_SPAN[0] + u[20] * (FAST_SPEED_SPAN[1] - FAST_SPEED_SPAN[0]), span)
+        share = jnp.where(fast, FAST_SOCIAL_SHARE, SOCIAL_SHARE)
     return dict(
         interior=walls, interior_mask=wall_mask,
         discs=discs, disc_mask=found[:MAX_DISCS], boxes=boxes, box_mask=found[MAX_DISCS:],
         num_peds=jnp.floor(u[21] * (MAX_PEDS + 1)).astype(jnp.int32),
         ped_speed=jnp.stack([speed_min, speed_min + span]),
-        ped_model=jnp.where(u[22] < SOCIAL_SHARE, PED_MODELS.index("social_force"),
+        ped_model=jnp.where(u[22] < share, PED_MODELS.index("social_force"),
                             PED_MODELS.index("random_walk")).astype(jnp.int32),
     )
 

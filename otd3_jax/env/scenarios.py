@@ -44,6 +44,7 @@ from otd3_jax.env.scene import arena_walls, box_segments, make_scene, pick_best
 from otd3_jax.env.types import PED_MODELS, EnvParams, ScenarioData, Scene
 
 PROCGEN = "procgen"
+PROCGEN_FAST = "procgen-fast"  # `procgen` with faster pedestrians, more of them by social force (training).
 
 Seq = tuple[tuple[float, ...], ...]
 
@@ -64,6 +65,7 @@ class ScenarioSpec:
     ped_waypoint_time: tuple[float, float] = (4.0, 12.0)
     ped_heading_noise: float = 0.3
     procedural: bool = False  # A new procgen layout at every respawn; geometry and pedestrian fields unused.
+    fast_peds: bool = False  # procedural: pedestrians up to 1.0 m/s, half by social force (`procgen-fast`).
 
     def __post_init__(self) -> None:
         w, h = self.arena
@@ -208,8 +210,9 @@ def load_yaml(path: str) -> ScenarioSpec:
 
 
 PROCGEN_SPEC = ScenarioSpec(PROCGEN, num_peds=procgen.MAX_PEDS, procedural=True)
+PROCGEN_FAST_SPEC = ScenarioSpec(PROCGEN_FAST, num_peds=procgen.MAX_PEDS, procedural=True, fast_peds=True)
 LAYOUT_LISTS = tuple(procgen.LIST_SEEDS)  # procgen-dev, procgen-test
-SCENARIO_NAMES = (*PRESETS, PROCGEN, *LAYOUT_LISTS)  # Every name `get_specs` knows.
+SCENARIO_NAMES = (*PRESETS, PROCGEN, PROCGEN_FAST, *LAYOUT_LISTS)  # Every name `get_specs` knows.
 
 
 def get_specs(name_or_path: str) -> tuple[ScenarioSpec, ...]:
@@ -226,6 +229,8 @@ def get_spec(name_or_path: str) -> ScenarioSpec:
         return PRESETS[name_or_path]
     if name_or_path == PROCGEN:
         return PROCGEN_SPEC
+    if name_or_path == PROCGEN_FAST:
+        return PROCGEN_FAST_SPEC
     if name_or_path in LAYOUT_LISTS:
         return procgen.listed_specs(name_or_path)[0]
     if name_or_path.endswith((".yaml", ".yml")):
@@ -329,6 +334,7 @@ def to_data(spec: ScenarioSpec, params: EnvParams) -> ScenarioData:
         ped_heading_noise=jnp.asarray(spec.ped_heading_noise, jnp.float32),
         ped_model=jnp.asarray(PED_MODELS.index(spec.ped_model), jnp.int32),
         procedural=jnp.asarray(spec.procedural),
+        fast_peds=jnp.asarray(spec.fast_peds),
     )
 
 
@@ -383,7 +389,7 @@ def _symmetry(key, walls: jax.Array, bounds: jax.Array) -> jax.Array:
 
 def _procedural(key: jax.Array, data: ScenarioData) -> ScenarioData:
     """data with a `procgen` layout drawn from key in place of its geometry and pedestrian settings."""
-    g = procgen.generate(procgen.training_seed(fastrand.split(key, 3)[2]), data.bounds)
+    g = procgen.generate(procgen.training_seed(fastrand.split(key, 3)[2]), data.bounds, data.fast_peds)
     n_walls, n_discs, n_boxes = data.walls.shape[0], data.discs.shape[0], data.boxes.shape[0]
     pad = lambda a, n, fill: jnp.concatenate([a, jnp.broadcast_to(jnp.asarray(fill, a.dtype), (n - a.shape[0], *a.shape[1:]))])  # noqa: E731
     walls = pad(jnp.concatenate([data.walls[:4], g["interior"]]), n_walls, 0.0)

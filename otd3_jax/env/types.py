@@ -246,6 +246,7 @@ class ScenarioData:
     ped_heading_noise: jax.Array  # () std of heading noise (rad / sqrt(s)).
     ped_model: jax.Array  # () int32 index into PED_MODELS: how this scenario's pedestrians walk.
     procedural: jax.Array  # () bool: draw a new `procgen` layout (geometry and pedestrians) at every respawn.
+    fast_peds: jax.Array  # () bool: procedural draws with `procgen-fast`'s pedestrians (up to 1.0 m/s, half social force).
 
 
 @struct.dataclass
