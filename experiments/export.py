@@ -6,7 +6,8 @@
 
 Keys: run_dir (a run directory or a policy folder), format (onnx | numpy), out (the file to write;
 default exports/<policy folder>-s<seed_index>.onnx or .npz), seed_index (which of the run's
-trained seeds, 0), engine (onnx: the graph written from the weights with the `onnx` package, the
+trained seeds, 0), safety_source (scan: the policy's safety filter, run by `Policy.command` of the
+NumPy runner, reads the scans, whatever it trained with; default: as trained), engine (onnx: the graph written from the weights with the `onnx` package, the
 default; jax2onnx: the JAX policy traced by jax2onnx, which must be importable).
 
 format=onnx writes <out> (input `obs` (batch, D) float32, output `action` (batch, A), and
@@ -33,6 +34,7 @@ class ExportConfig:
     out: str = ""
     seed_index: int = 0
     engine: str = "onnx"  # onnx | jax2onnx (format=onnx only)
+    safety_source: str = ""  # "" = as trained; scan: ship the scan-only filter (Policy.command) with it.
 
 
 def parse(argv: list[str]) -> ExportConfig:
@@ -60,7 +62,8 @@ def run(cfg: ExportConfig) -> list[str]:
     """Export as `cfg` says; returns the paths written."""
     from otd3_jax import export
 
-    ex = export.load(cfg.run_dir, cfg.seed_index)
+    ex = export.load(cfg.run_dir, cfg.seed_index,
+                     (f"env.safety_source={cfg.safety_source}",) if cfg.safety_source else ())
     if cfg.format == "onnx":
         return export.write_onnx(ex, cfg.out, cfg.engine)
     return export.write_numpy(ex, cfg.out)

@@ -21,7 +21,7 @@ import shutil
 
 import numpy as np
 
-from otd3_jax.env import kinematics, lidar, observation
+from otd3_jax.env import kinematics, lidar, observation, safety
 from otd3_jax.env.types import EnvParams
 from otd3_jax.learner import config
 from otd3_jax.learner import networks
@@ -146,15 +146,21 @@ def metadata(cfg: config.TrainConfig, hidden: list[int], source: dict) -> dict:
             "robot_radius": p.robot_radius, "goal_radius": p.goal_radius, "dt": p.dt,
             "safety_filter": p.safety_filter, "safety_fallback": p.safety_fallback,
             "safety_margin": p.safety_margin, "safety_horizon": p.safety_horizon,
+            "safety_source": p.safety_source, "sensors": p.sensors,
+            "scan_filter": {"sectors": safety.sectors(p), "gate_speed": safety.GATE_SPEED,
+                            "tolerance": safety.TOLERANCE, "evade_directions": safety.EVADE_DIRECTIONS},
             "ped_radius": p.ped_radius,
             "path_hint": p.path_hint, "path_grid": p.path_grid, "path_lookahead": p.path_lookahead,
             "path_clearance": p.path_clearance, "path_margin": planner.PATH_MARGIN,
             "path_clearance_cost": planner.PATH_CLEARANCE_COST,
             "path_hint_needs": guide if p.path_hint else None,
-            "safety_filter_needs": ("before executing a twist, the pose predicted after dt must keep "
-                                    "robot_radius + safety_margin from static geometry and pedestrians (otd3_jax.env."
-                                    "env.NavEnv.safety_filter); else " + ("stop" if p.safety_fallback == "stop" else
-                                    "the candidate twist clear longest, then farthest from pedestrians"))
+            "safety_filter_needs": (("the scan filter, which Policy.command runs from the raw scan and the "
+                                     "odometry pose (otd3_jax.env.safety.scan_filter)") if p.safety_source == "scan" else
+                                    ("before executing a twist, the pose predicted after dt must keep "
+                                     "robot_radius + safety_margin from static geometry and pedestrians (otd3_jax.env."
+                                     "env.NavEnv.safety_filter, an oracle: it read the simulator's truth, which the "
+                                     "export cannot hold); else " + ("stop" if p.safety_fallback == "stop" else
+                                     "the candidate twist clear longest, then farthest from pedestrians")))
             if p.safety_filter else None,
         },
         "config": config.to_yaml(cfg),
@@ -195,8 +201,11 @@ class Exported:
     policy: object  # (params, obs) -> action, the JAX policy.
 
 
-def load(run_dir: str, seed_index: int = 0) -> Exported:
+def load(run_dir: str, seed_index: int = 0, env_overrides: tuple[str, ...] = ()) -> Exported:
     """Seed `seed_index` of the policy saved in `run_dir` (a run directory or a policy folder).
+
+    `env_overrides`: `env.<option>=<value>` pairs the robot runs under instead of the trained ones
+    (e.g. `env.safety_source=scan`: export the scan filter with a policy trained with the oracle's).
 
     Raises:
       ValueError: no policy there, or a seed index outside [0, num_seeds).
@@ -210,6 +219,10 @@ def load(run_dir: str, seed_index: int = 0) -> Exported:
         raise ValueError(f"seed_index={seed_index} is invalid: {run_dir!r} holds {cfg.num_seeds} seed(s), "
                          f"so it must be in [0, {cfg.num_seeds - 1}]")
     params, cfg, policy = load_policy(run_dir)
+    bad = [o for o in env_overrides if not o.startswith("env.")]
+    if bad:
+        raise ValueError(f"env_overrides {bad} are invalid: each must be env.<option>=<value>")
+    cfg = config.validate(config.merge_overrides(cfg, list(env_overrides)))
     if cfg.num_seeds > 1:
         params = jax.tree.map(lambda x: x[seed_index], params)
     params = jax.tree.map(np.asarray, params)

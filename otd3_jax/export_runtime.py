@@ -10,6 +10,8 @@ to them. This module imports only `json` and `numpy`, so it is the one file a ro
                              ranges=scan, goal=(gx, gy))          # + waypoint=, path_length= with a path hint
     action = policy(obs)                                           # (A,) in [-1, 1]
     body_twist, wheel_speeds = policy.command(action)              # m/s, m/s, rad/s (robot frame); rad/s
+    # A policy trained with env.safety_source=scan: the same scan filter, from the scan and odometry pose
+    body_twist, wheel_speeds = policy.command(action, ranges=scan, pose=(x, y, th))
 
 The forward pass is `otd3_jax.learner.networks` written in NumPy (float32, as the JAX policy runs):
 Dense -> LayerNorm (Flax's: fast variance max(0, E[x^2] - E[x]^2), eps 1e-6) -> ReLU per hidden
@@ -25,6 +27,7 @@ import numpy as np
 
 FORMAT = "otd3_jax-policy"
 FORMAT_VERSION = 1
+F32 = np.float32
 
 
 def layer_norm(x: np.ndarray, scale: np.ndarray, bias: np.ndarray, eps: float) -> np.ndarray:
@@ -186,25 +189,176 @@ class Policy:
         assert obs.shape == (self.obs_size,), (obs.shape, self.obs_size)
         return obs
 
-    def command(self, action) -> tuple[np.ndarray, np.ndarray]:
-        """(body twist (..., 3) vx, vy m/s and omega rad/s in the robot frame, wheel speeds (..., 3) rad/s).
+    def _execute(self, action) -> tuple[np.ndarray, np.ndarray]:
+        return execute(action, self.metadata["action"])
+
+    def command(self, action, ranges=None, pose=None, prev_ranges=None,
+                prev_pose=None) -> tuple[np.ndarray, np.ndarray]:
+        """(body twist (3,) or (..., 3) vx, vy m/s and omega rad/s in the robot frame, wheel speeds rad/s).
 
         What the env executes for `action` (`kinematics.execute`): clip to [-1, 1], scale by the
         velocity bounds (unicycle: vy = 0), inverse kinematics, scale all three wheels together so
         none exceeds the wheel limit, forward kinematics. Send the twist (e.g. geometry_msgs/Twist)
-        or the wheel speeds; the safety filter the policy trained with is not part of this.
+        or the wheel speeds.
+
+        A policy trained with the scan-only safety filter (metadata env.safety_filter and
+        env.safety_source "scan") needs `ranges` (num_beams,) m, the raw scan the observation was
+        built from, and `pose` (3,) x, y, heading, the odometry pose it was taken at: the twist is
+        then filtered as the env filters it (`ScanFilter`, `otd3_jax.env.safety.scan_filter`),
+        against the previous call's scan and pose (or `prev_ranges`, `prev_pose` when given; the
+        first call after `reset_filter` uses the current ones: nothing moves). `last_overridden`
+        says whether the filter replaced the twist. An oracle filter (the simulator's truth) is not
+        part of this: a robot has no equivalent of it (docs/deploy.md).
         """
-        act = self.metadata["action"]
-        a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
-        if act["mode"] == "omni":
-            body = a * np.asarray(act["scale"], np.float64)
+        body, wheels = self._execute(action)
+        env = self.metadata["env"]
+        self.last_overridden = False
+        if not (env.get("safety_filter") and env.get("safety_source", "oracle") == "scan"):
+            return body, wheels
+        if ranges is None or pose is None:
+            raise ValueError("this policy's safety filter reads the scan: pass ranges=(num_beams,) m and "
+                             "pose=(x, y, heading) (odometry) to command")
+        if np.ndim(action) != 1:
+            raise ValueError(f"command with the scan filter takes one action (A,), got shape {np.shape(action)}")
+        ranges = self.pool_input(ranges)
+        pose = np.asarray(pose, np.float64)
+        if prev_ranges is None:
+            prev_ranges, prev_pose = (ranges, pose) if self._prev is None else self._prev
         else:
-            body = np.stack([a[..., 0] * act["scale"][0], np.zeros_like(a[..., 0]), a[..., 1] * act["scale"][1]], -1)
-        kin = act["kinematics"]
-        wheels = body @ np.asarray(kin["inverse_matrix"]).T
-        peak = np.max(np.abs(wheels), axis=-1, keepdims=True)
-        wheels = wheels * np.minimum(1.0, kin["wheel_limit"] / np.maximum(peak, 1e-9))
-        return wheels @ np.asarray(kin["forward_matrix"]).T, wheels
+            prev_ranges, prev_pose = self.pool_input(prev_ranges), np.asarray(prev_pose, np.float64)
+        filt = ScanFilter(self.metadata)
+        body, wheels, self.last_overridden = filt(ranges, prev_ranges, pose, prev_pose, body, wheels)
+        self._prev = (ranges, pose)
+        return body, wheels
+
+    _prev = None
+    last_overridden = False
+
+    def reset_filter(self) -> None:
+        """Forget the previous scan (after the robot was moved by hand, or at start)."""
+        self._prev = None
+
+    def pool_input(self, ranges) -> np.ndarray:
+        """A raw scan (num_beams,) cleaned as `pool` does (NaN, inf, beyond range -> max_range; negatives -> 0)."""
+        lid = self.metadata["observation"]["lidar"]
+        r = np.asarray(ranges, np.float64)
+        if r.shape != (lid["num_beams"],):
+            raise ValueError(f"scan of shape {r.shape}: the policy needs ({lid['num_beams']},) beams")
+        return np.clip(np.nan_to_num(r, nan=lid["max_range"], posinf=lid["max_range"]), 0.0, lid["max_range"])
+
+
+def execute(action, act: dict) -> tuple[np.ndarray, np.ndarray]:
+    """`kinematics.execute` for actions (..., A) under the metadata's `action` block: (body twist (..., 3),
+    wheel speeds (..., 3)), float64."""
+    a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
+    if act["mode"] == "omni":
+        body = a * np.asarray(act["scale"], np.float64)
+    else:
+        body = np.stack([a[..., 0] * act["scale"][0], np.zeros_like(a[..., 0]), a[..., 1] * act["scale"][1]], -1)
+    kin = act["kinematics"]
+    wheels = body @ np.asarray(kin["inverse_matrix"]).T
+    peak = np.max(np.abs(wheels), axis=-1, keepdims=True)
+    wheels = wheels * np.minimum(1.0, kin["wheel_limit"] / np.maximum(peak, 1e-9))
+    return wheels @ np.asarray(kin["forward_matrix"]).T, wheels
+
+
+def integrate(pose: np.ndarray, twist: np.ndarray, dt: float) -> np.ndarray:
+    """`kinematics.integrate`: the pose (3, ...) after dt under a constant body twist (3, ...) (exact arc)."""
+    vx, vy, w = twist[0], twist[1], twist[2]
+    th = pose[2]
+    dth = w * dt
+    small = np.abs(dth) < 1e-6
+    safe = np.where(small, 1.0, dth)
+    sa = np.where(small, 1.0 - dth ** 2 / 6.0, np.sin(safe) / safe)
+    ca = np.where(small, dth / 2.0, (1.0 - np.cos(safe)) / safe)
+    dx, dy = (vx * sa - vy * ca) * dt, (vx * ca + vy * sa) * dt
+    c, s = np.cos(th), np.sin(th)
+    return np.stack([pose[0] + c * dx - s * dy, pose[1] + s * dx + c * dy, wrap_angle(th + dth)])
+
+
+class ScanFilter:
+    """The scan-only safety filter in NumPy (`otd3_jax.env.safety`, docs/method.md D6): a pure function of
+    the current and previous scan, their odometry poses and the twist; its constants from the metadata."""
+
+    def __init__(self, metadata: dict):
+        env, lid = metadata["env"], metadata["observation"]["lidar"]
+        sf = env["scan_filter"]
+        self.n, self.rmax = int(lid["num_beams"]), float(lid["max_range"])
+        self.sectors, self.gate_speed, self.tol = int(sf["sectors"]), float(sf["gate_speed"]), float(sf["tolerance"])
+        self.dt, self.horizon, self.fallback = float(env["dt"]), int(env["safety_horizon"]), env["safety_fallback"]
+        self.need = float(env["robot_radius"]) + float(env["safety_margin"])
+        self.radius = float(env["robot_radius"])
+        self.directions = int(sf["evade_directions"])
+        self.action = metadata["action"]
+        self.angles = 2.0 * np.pi * np.arange(self.n) / self.n
+
+    def _previous_in_frame(self, prev, prev_pose, pose) -> np.ndarray:
+        hit = prev < self.rmax
+        wx = prev_pose[0] + prev * np.cos(prev_pose[2] + self.angles)
+        wy = prev_pose[1] + prev * np.sin(prev_pose[2] + self.angles)
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        dx, dy = wx - pose[0], wy - pose[1]
+        lx, ly = c * dx + s * dy, c * dy - s * dx
+        rho = np.sqrt(lx * lx + ly * ly)
+        sector = np.minimum(np.floor((np.arctan2(ly, lx) % (2.0 * np.pi)) * (self.sectors / (2.0 * np.pi))),
+                            self.sectors - 1).astype(int)
+        member = (sector[None, :] == np.arange(self.sectors)[:, None]) & hit[None, :]
+        return np.min(np.where(member, rho[None, :], self.rmax), axis=1)
+
+    def motion(self, ranges, prev, pose, prev_pose) -> tuple[np.ndarray, np.ndarray]:
+        """(closing rate per beam (num_beams,) m/s, confirmed returns (num_beams,) bool)."""
+        before = self._previous_in_frame(prev, prev_pose, pose)
+        per = self.n // self.sectors
+        now = ranges.reshape(self.sectors, per).min(-1)
+        gate = self.gate_speed * self.dt + self.tol
+        jump = now - before
+        rate = np.where(np.abs(jump) <= gate, np.minimum(jump, 0.0) / self.dt, 0.0)
+        confirmed = (ranges < self.rmax) & (ranges >= self.radius) & (ranges >= np.repeat(before, per) - gate)
+        return np.repeat(rate, per), confirmed
+
+    def clearance(self, ranges, prev, pose, prev_pose, bodies) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(free, steps clear, clearance), each (C,), for body twists (C, 3) (`safety.scan_clearance`)."""
+        twist = bodies.T
+        poses = [integrate(np.broadcast_to(pose[:, None], twist.shape), twist, self.dt)]
+        for _ in range(1, self.horizon):
+            poses.append(integrate(poses[-1], twist, self.dt))
+        rate, confirmed = self.motion(ranges, prev, pose, prev_pose)
+        cos_a, sin_a = np.cos(pose[2] + self.angles), np.sin(pose[2] + self.angles)
+
+        def gap2(qx, qy, rng):
+            wx, wy = pose[0] + rng * cos_a, pose[1] + rng * sin_a
+            d2 = (qx[:, None] - wx) ** 2 + (qy[:, None] - wy) ** 2
+            return np.min(np.where(confirmed, d2, 1e6), axis=-1)
+
+        now = gap2(poses[0][0], poses[0][1], ranges)
+        free = np.sqrt(now) >= self.need
+        if self.fallback == "evade":
+            rows = np.stack([gap2(q[0], q[1], ranges + rate * (k + 1) * self.dt)
+                             for k, q in enumerate(poses)])
+            rows[0] = np.minimum(rows[0], now)
+        else:
+            rows = now[None]
+        clear = np.sqrt(np.minimum.accumulate(rows, axis=0))
+        return free, np.sum(clear >= self.need, axis=0), clear[-1]
+
+    def __call__(self, ranges, prev, pose, prev_pose, body, wheels) -> tuple[np.ndarray, np.ndarray, bool]:
+        """(body (3,), wheels (3,), overridden) for the twist body (3,) with wheel speeds (3,) (`safety.select_twist`)."""
+        cands = [(body, wheels)]
+        if self.fallback == "evade":
+            size = int(self.action["size"])
+            cands.append((np.zeros(3), np.zeros(3)))
+            for a in 2.0 * np.pi * np.arange(self.directions if size == 3 else 1) / self.directions:
+                cands.append(execute(np.array([np.cos(a), np.sin(a), 0.0][:size]), self.action))
+        free, steps, clear = self.clearance(ranges, prev, pose, prev_pose, np.stack([b for b, _ in cands]))
+        if free[0] and steps[0] == self.horizon:
+            return body, wheels, False
+        if self.fallback == "stop":
+            return np.zeros(3), np.zeros(3), True
+        best, best_key, own = (np.zeros(3), np.zeros(3)), (0, -1e6), False
+        for i, (b, w) in enumerate(cands):  # The policy's own twist first, kept on ties.
+            if free[i] and steps[i] >= 1 and (steps[i] > best_key[0] or (steps[i] == best_key[0] and clear[i] > best_key[1])):
+                best, best_key, own = (b, w), (steps[i], clear[i]), i == 0
+        return best[0], best[1], not own
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -215,6 +215,91 @@ def test_runtime_observation_and_command_match_the_env(rollout, tmp_path):
     np.testing.assert_allclose(got_wheels, wheels, rtol=1e-5, atol=1e-5)
 
 
+SCAN_FILE = os.path.join(ROOT, "tests", "golden", "scan_filter_rollout.npz")
+SCAN_POLICY = ("otd3-plus", ("env.safety_source=scan",))  # Trained with the oracle filter, run with the scan's.
+
+
+def make_scan_rollout(copies: int = 12, steps: int = 30) -> dict:
+    """pretrained/otd3-plus (seed 0) in eval-3 with env.safety_source=scan: per step and copy the observation,
+    the filter's inputs (scan, previous scan, their poses) and the twist the env executed (the JAX stack)."""
+    from otd3_jax.env import safety
+
+    params, cfg, policy = load_policy(os.path.join(PRETRAINED, SCAN_POLICY[0]))
+    cfg = C.validate(C.merge_overrides(cfg, list(SCAN_POLICY[1])))
+    p0 = jax.tree.map(lambda x: x[0], params)
+    env = E.make("eval-3", share_with=("eval-3",), **C.env_kwargs(cfg))
+    p = env.params
+
+    def executed(es, action):  # What the env's step executes for `action`, filter included.
+        return env._filter(es, *kinematics.execute(action, p))[:3]
+
+    @jax.jit
+    def step(st):
+        action = policy(p0, st.obs)
+        es = st.pipeline_state
+        body, _, over = jax.vmap(executed)(es, action)
+        rec = dict(obs=st.obs, ranges=es.lidar, prev_ranges=es.scan_prev, pose=es.pose, prev_pose=es.pose_prev,
+                   body=body, overridden=over)
+        return env.step_batch(st, action), rec
+
+    assert safety.sectors(p) == 40
+    st = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(11), copies))
+    recs = []
+    for _ in range(steps):
+        st, rec = step(st)
+        recs.append(jax.device_get(rec))
+    return {k: np.concatenate([r[k] for r in recs]) for k in recs[0]}
+
+
+@pytest.fixture(scope="module")
+def scan_rollout():
+    """The committed `make_scan_rollout` (360 rows)."""
+    with np.load(SCAN_FILE, allow_pickle=False) as f:
+        return {k: f[k] for k in f.files}
+
+
+def test_exported_stack_with_the_scan_filter_equals_the_jax_stack(scan_rollout, tmp_path):
+    """The NumPy runner's observation -> action -> Policy.command(ranges, pose) executes, within 1e-5,
+    the twist the env executed on a recorded otd3-plus rollout with the scan filter (360 steps, some of
+    them overridden); and the committed twists are what the JAX filter gives for the recorded inputs."""
+    from otd3_jax.env import safety
+
+    r = scan_rollout
+    ex = export.load(os.path.join(PRETRAINED, SCAN_POLICY[0]), 0, SCAN_POLICY[1])
+    npz, _, _ = export.write_numpy(ex, str(tmp_path / "plus.npz"))
+    pol = _runtime(str(tmp_path)).Policy.load(npz)
+    assert pol.metadata["env"]["safety_source"] == "scan" and pol.metadata["env"]["safety_fallback"] == "evade"
+    p = export.env_params(C.validate(C.merge_overrides(policy_config(os.path.join(PRETRAINED, SCAN_POLICY[0])),
+                                                       list(SCAN_POLICY[1]))))
+    jax_body = jax.jit(jax.vmap(lambda a, rg, pr, q, qp: safety.scan_filter(rg, pr, q, qp, *kinematics.execute(a, p),
+                                                                            p)[0]))(
+        jnp.asarray(np.asarray(ex.policy(ex.params, r["obs"]))), r["ranges"], r["prev_ranges"], r["pose"], r["prev_pose"])
+    np.testing.assert_allclose(np.asarray(jax_body), r["body"], rtol=0, atol=1e-6)
+    got, over = [], []
+    for i in range(r["obs"].shape[0]):
+        body, _ = pol.command(pol(r["obs"][i]), ranges=r["ranges"][i], pose=r["pose"][i],
+                              prev_ranges=r["prev_ranges"][i], prev_pose=r["prev_pose"][i])
+        got.append(body)
+        over.append(pol.last_overridden)
+    np.testing.assert_allclose(np.asarray(got), r["body"], rtol=0, atol=TOL)
+    np.testing.assert_array_equal(np.asarray(over), r["overridden"])
+    assert 10 <= r["overridden"].sum() <= 0.5 * len(over)  # The filter acted, and not everywhere.
+    # Stateful use (the robot's loop): the runner keeps the previous scan itself.
+    pol.reset_filter()
+    first, _ = pol.command(pol(r["obs"][0]), ranges=r["ranges"][0], pose=r["pose"][0])
+    np.testing.assert_allclose(first, r["body"][0], atol=TOL)
+    with pytest.raises(ValueError, match="pass ranges="):
+        pol.command(pol(r["obs"][0]))
+
+
+@pytest.mark.slow  # Default-suite budget (issue 17): an env program of its own; -m slow runs it.
+def test_committed_scan_rollout_is_the_rollouts(scan_rollout):
+    fresh = make_scan_rollout()
+    n = 12 * 8  # The first 8 steps to float rounding (later ones may part on another CPU family).
+    for k in ("obs", "ranges", "prev_ranges", "pose", "prev_pose", "body"):
+        np.testing.assert_allclose(scan_rollout[k][:n], fresh[k][:n], rtol=0, atol=1e-4)
+
+
 @pytest.mark.parametrize("args,message", [
     ([], "run_dir= is required"),
     (["run_dir=/no/such/dir", "format=onnx"], "run_dir='/no/such/dir' does not exist"),
@@ -240,8 +325,13 @@ def test_command_line_exit_status(tmp_path):
 
 
 if __name__ == "__main__":
-    if sys.argv[1:] != ["--write"]:
-        sys.exit(f"usage: python {sys.argv[0]} --write   (regenerates {OBS_FILE})")
+    if sys.argv[1:] not in (["--write"], ["--write-scan"]):
+        sys.exit(f"usage: python {sys.argv[0]} --write | --write-scan   (regenerates {OBS_FILE} | {SCAN_FILE})")
+    if sys.argv[1] == "--write-scan":
+        rec = make_scan_rollout()
+        np.savez_compressed(SCAN_FILE, **rec)
+        print(f"{SCAN_FILE}: {rec['obs'].shape[0]} rows, {int(rec['overridden'].sum())} overridden")
+        sys.exit(0)
     obs = make_rollout()[0]
     np.savez_compressed(OBS_FILE, obs=obs)
     print(f"{OBS_FILE}: {obs.shape} {obs.dtype}")

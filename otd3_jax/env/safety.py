@@ -147,7 +147,7 @@ def scan_clearance(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, p
     Returns:
       free: the pose after dt keeps robot_radius + safety_margin from every confirmed return as it is
       now; steps: the leading actions (0..H) with that margin kept from the returns where "evade"
-      predicts them (after k * dt, moving along their beams at their sector's closing rate; the first
+      predicts them (after k * dt, moving along their beams' lines at their sector's closing rate; the first
       action also from where they are now; "stop": now only); clearance: the smallest over the horizon.
     """
     p = params
@@ -166,7 +166,9 @@ def scan_clearance(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, p
     free = jnp.sqrt(now) >= need
     if p.safety_fallback == "evade":
         ahead = jnp.arange(1, p.safety_horizon + 1, dtype=jnp.float32)[:, None] * p.dt  # (H, 1)
-        rng = jnp.maximum(ranges[None, :] + rate[None, :] * ahead, 0.0)  # (H, num_beams)
+        # Along the beam's line: a return predicted past the sensor goes on to the other side (a walker
+        # keeps walking), rather than stopping at the robot's start, where every candidate would tie.
+        rng = ranges[None, :] + rate[None, :] * ahead  # (H, num_beams)
         rows = jax.vmap(gap2)(px, py, rng)  # (H, C)
         rows = rows.at[0].min(now)
     else:
