@@ -85,6 +85,8 @@ class Policy:
         self.layout = metadata["observation"]["layout"]
         self.obs_size = int(metadata["observation"]["size"])
         self.action_size = int(metadata["action"]["size"])
+        self._prev = None  # The scan filter's previous (scan, odometry pose), see `command`.
+        self.last_overridden = False
 
     @classmethod
     def load(cls, path: str) -> "Policy":
@@ -139,11 +141,7 @@ class Policy:
         minimum over consecutive groups of num_beams / bins beams.
         """
         lid = self.metadata["observation"]["lidar"]
-        r = np.asarray(ranges, np.float64)
-        if r.shape[-1:] != (lid["num_beams"],):
-            raise ValueError(f"scan of shape {r.shape}: the policy needs {lid['num_beams']} beams "
-                             f"(resample the sensor to the angles in metadata['observation']['lidar'])")
-        r = np.clip(np.nan_to_num(r, nan=lid["max_range"], posinf=lid["max_range"]), 0.0, lid["max_range"])
+        r = self.clean_scan(ranges)
         bins = lid["bins"] or lid["num_beams"]
         return r.reshape(*r.shape[:-1], bins, lid["num_beams"] // bins).min(-1)
 
@@ -220,30 +218,28 @@ class Policy:
                              "pose=(x, y, heading) (odometry) to command")
         if np.ndim(action) != 1:
             raise ValueError(f"command with the scan filter takes one action (A,), got shape {np.shape(action)}")
-        ranges = self.pool_input(ranges)
+        ranges = self.clean_scan(ranges)
         pose = np.asarray(pose, np.float64)
         if prev_ranges is None:
             prev_ranges, prev_pose = (ranges, pose) if self._prev is None else self._prev
         else:
-            prev_ranges, prev_pose = self.pool_input(prev_ranges), np.asarray(prev_pose, np.float64)
+            prev_ranges, prev_pose = self.clean_scan(prev_ranges), np.asarray(prev_pose, np.float64)
         filt = ScanFilter(self.metadata)
         body, wheels, self.last_overridden = filt(ranges, prev_ranges, pose, prev_pose, body, wheels)
         self._prev = (ranges, pose)
         return body, wheels
 
-    _prev = None
-    last_overridden = False
-
     def reset_filter(self) -> None:
         """Forget the previous scan (after the robot was moved by hand, or at start)."""
         self._prev = None
 
-    def pool_input(self, ranges) -> np.ndarray:
-        """A raw scan (num_beams,) cleaned as `pool` does (NaN, inf, beyond range -> max_range; negatives -> 0)."""
+    def clean_scan(self, ranges) -> np.ndarray:
+        """Raw scans (..., num_beams) in metres, cleaned: NaN, inf and beyond range -> max_range; negatives -> 0."""
         lid = self.metadata["observation"]["lidar"]
         r = np.asarray(ranges, np.float64)
-        if r.shape != (lid["num_beams"],):
-            raise ValueError(f"scan of shape {r.shape}: the policy needs ({lid['num_beams']},) beams")
+        if r.shape[-1:] != (lid["num_beams"],):
+            raise ValueError(f"scan of shape {r.shape}: the policy needs {lid['num_beams']} beams "
+                             f"(resample the sensor to the angles in metadata['observation']['lidar'])")
         return np.clip(np.nan_to_num(r, nan=lid["max_range"], posinf=lid["max_range"]), 0.0, lid["max_range"])
 
 

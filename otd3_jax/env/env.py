@@ -26,6 +26,12 @@ keeps its pose and gets the next goal from where it is; after a collision it res
 free pose (with a freshly drawn scene when the scenario is randomised, and new pedestrians).
 Every copy draws from its own key: no cached first state is ever replayed.
 
+Safety filter (D6, D13): `EnvParams.safety_source` "oracle" reads the scene and the pedestrians'
+true state (`_predicted_clearance`, privileged); "scan" reads only the current and previous lidar
+scans, their odometry poses and the twist (`otd3_jax.env.safety`). Sensors (D14): "realistic"
+corrupts every scan, adds odometry noise to the measured twist and executes each action one step
+late (`otd3_jax.env.sensors`, `EnvState.pending`).
+
 Path hint (`EnvParams.path_hint`, not in the paper, `otd3_jax.env.planner`): when a goal is set, a
 geodesic distance field over the static map is computed for it (`EnvState.path_field`); every step
 the observation also carries the bearing of the waypoint it gives and the path length left, and D4's
