@@ -94,9 +94,11 @@ def run(cfg: BenchmarkConfig, log=print) -> dict:
     units = (f"{seeds} training seeds x episodes" if seeds > 1 else
              "episodes (one training seed)" if cfg.policy == "trained" else "episodes (a script: no training seed)")
     uses = runtime_inputs(tcfg.env, cfg.policy)
+    sensors = tcfg.env.sensors
     title = (f"{name}, {cfg.split} split: evaluation seeds {list(split.seeds)}; eval-1/2/3 {cfg.copies} copies x "
              f"{cfg.targets} targets, layout lists one copy per layout x {cfg.list_targets} targets, per seed; "
-             f"pooled over attempts, 95% interval over {units} (docs/benchmark.md); uses at run time: {uses}")
+             f"pooled over attempts, 95% interval over {units} (docs/benchmark.md); uses at run time: {uses}; "
+             f"sensors: {sensors}")
     out_dir = cfg.out_dir or default_out_dir(cfg)
     md = write_tables(rows, out_dir, title=title).replace("| policy |", "| scenario |", 1)
     with open(os.path.join(out_dir, "table.md"), "w") as f:
@@ -106,7 +108,7 @@ def run(cfg: BenchmarkConfig, log=print) -> dict:
         json.dump({"run_dir": cfg.run_dir, "split": cfg.split, "policy": cfg.policy,
                    "filter": "on" if cfg.filter else "off",
                    "seeds": list(split.seeds), "training_seeds": seeds, "targets": cfg.targets,
-                   "copies": cfg.copies, "list_targets": cfg.list_targets, "uses_at_run_time": uses,
+                   "copies": cfg.copies, "list_targets": cfg.list_targets, "uses_at_run_time": uses, "sensors": sensors,
                    "env": {k: v for k, v in sorted(env_kwargs(tcfg).items()) if isinstance(v, (bool, int, float, str))},
                    "rows": {k: {m: list(v) for m, v in r.items()} for k, r in rows.items()}}, f, indent=1)
     from otd3_jax.figures import crowd_distributions

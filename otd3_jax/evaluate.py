@@ -303,7 +303,7 @@ def runtime_inputs(env_cfg, policy: str = "trained") -> str:
     if env_cfg.path_hint or policy == "hint":
         used.append("static map (path hint)")
     if env_cfg.safety_filter:
-        if getattr(env_cfg, "safety_source", "oracle") == "scan":
+        if env_cfg.safety_source == "scan":
             used.append("scan history (scan filter)")
         else:
             used.append("true pedestrian state and static map (oracle filter)")
