@@ -231,7 +231,7 @@ class NavEnv(Env):
         # EXECUTE: the twist the wheels can really give (D1). Realistic sensors (D14): the action
         # chosen now is executed at the next step; this step executes the one chosen before. The
         # filter sits at the base and checks the twist when it is executed, with the newest scan.
-        executed = es.pending if p.realistic else action
+        executed = es.pending if p.realistic and sensors.LATENCY else action
         body, wheels = kinematics.execute(executed, p)
         overridden = unsafe_kept = jnp.zeros((), bool)
         if p.safety_filter:

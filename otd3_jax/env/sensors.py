@@ -32,6 +32,10 @@ VEL_STD = 0.02  # m/s
 OMEGA_STD = 0.05  # rad/s
 NOMINAL = np.array([RANGE_STD, RANGE_REL, DROP, SPURIOUS, VEL_STD, OMEGA_STD], np.float32)
 NUM_LEVELS = len(NOMINAL)
+# The realistic terms by name, with the levels each one sets (indices into NOMINAL); "latency" has none.
+# Internal, for measuring each term's share (`experiments.sensor_terms`); the public options never change them.
+TERMS = {"range_noise": (0, 1), "dropped": (2,), "spurious": (3,), "velocity_noise": (4, 5), "latency": ()}
+LATENCY = True  # Whether realistic sensors execute an action one step late (read when the env is traced).
 
 
 def levels(seed: jax.Array, randomize: bool) -> jax.Array:

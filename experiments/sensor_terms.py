@@ -1,0 +1,46 @@
+"""Evaluate with one term of the realistic sensors switched off, to measure what each term costs.
+
+    python -m experiments.sensor_terms off=spurious run_dir=pretrained/otd3-plus scenario=eval-3 copies=8 \
+        targets=25 env.safety_source=scan env.sensors=realistic out_dir=/tmp/x
+
+off: one of range_noise | dropped | spurious | velocity_noise | latency (`otd3_jax.env.sensors.TERMS`);
+every other argument goes to `python -m experiments.evaluate` unchanged (its split rules included).
+The term is switched off in this process only, before anything is traced: its levels in
+`sensors.NOMINAL` are set to 0 (latency: `sensors.LATENCY = False`). Needs env.sensors=realistic.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from experiments import command_args
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = command_args(argv, __doc__)
+    if argv is None:
+        return 0
+    from otd3_jax.env import sensors
+
+    offs = [a.split("=", 1)[1] for a in argv if a.startswith("off=")]
+    rest = [a for a in argv if not a.startswith("off=")]
+    if len(offs) != 1 or offs[0] not in sensors.TERMS:
+        print(f"error: off={offs[0] if offs else ''!r}: give exactly one of {tuple(sensors.TERMS)}", file=sys.stderr)
+        return 2
+    if "env.sensors=realistic" not in rest:
+        print("error: switching a realistic term off needs env.sensors=realistic", file=sys.stderr)
+        return 2
+    term = offs[0]
+    if term == "latency":
+        sensors.LATENCY = False
+    else:
+        sensors.NOMINAL = sensors.NOMINAL.copy()
+        sensors.NOMINAL[list(sensors.TERMS[term])] = 0.0
+    print(f"realistic sensors without {term}: levels {sensors.NOMINAL.tolist()}, latency {sensors.LATENCY}")
+    from experiments import evaluate
+
+    return evaluate.main(rest)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
