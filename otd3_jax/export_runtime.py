@@ -285,8 +285,16 @@ class ScanFilter:
         self.need = float(env["robot_radius"]) + float(env["safety_margin"])
         self.radius = float(env["robot_radius"])
         self.directions = int(sf["evade_directions"])
+        # Exports written before the deadband (2026-12-18) have no deadband: noise-free sensors.
+        self.deadband = float(sf.get("deadband_sigmas", 0.0))
+        self.order = int(sf.get("rate_order", 1))  # Before it: the sector's nearest return.
+        self.noise_std, self.noise_rel = (float(v) for v in sf.get("range_noise", (0.0, 0.0)))
         self.action = metadata["action"]
         self.angles = 2.0 * np.pi * np.arange(self.n) / self.n
+
+    def _nearest(self, values: np.ndarray, member: np.ndarray) -> np.ndarray:
+        """The rate_order smallest (S, k), ascending, of values (S, N) where member (`safety.nearest`)."""
+        return np.sort(np.where(member, values, self.rmax), axis=-1)[:, :self.order]
 
     def _previous_in_frame(self, prev, prev_pose, pose) -> np.ndarray:
         hit = prev < self.rmax
@@ -299,17 +307,20 @@ class ScanFilter:
         sector = np.minimum(np.floor((np.arctan2(ly, lx) % (2.0 * np.pi)) * (self.sectors / (2.0 * np.pi))),
                             self.sectors - 1).astype(int)
         member = (sector[None, :] == np.arange(self.sectors)[:, None]) & hit[None, :]
-        return np.min(np.where(member, rho[None, :], self.rmax), axis=1)
+        return self._nearest(np.broadcast_to(rho[None, :], member.shape), member)
 
     def motion(self, ranges, prev, pose, prev_pose) -> tuple[np.ndarray, np.ndarray]:
-        """(closing rate per beam (num_beams,) m/s, confirmed returns (num_beams,) bool)."""
+        """(closing rate per beam (num_beams,) m/s, confirmed returns (num_beams,) bool) (`safety.scan_motion`)."""
         before = self._previous_in_frame(prev, prev_pose, pose)
         per = self.n // self.sectors
-        now = ranges.reshape(self.sectors, per).min(-1)
+        now = self._nearest(ranges.reshape(self.sectors, per), np.ones((self.sectors, per), bool))
         gate = self.gate_speed * self.dt + self.tol
         jump = now - before
-        rate = np.where(np.abs(jump) <= gate, np.minimum(jump, 0.0) / self.dt, 0.0)
-        confirmed = (ranges < self.rmax) & (ranges >= self.radius) & (ranges >= np.repeat(before, per) - gate)
+        deadband = self.deadband * np.sqrt(2.0) * (self.noise_std + self.noise_rel * np.minimum(now, before))
+        seen = (now < self.rmax) & (before < self.rmax)
+        moving = seen & (np.abs(jump) <= gate) & (np.abs(jump) > deadband)
+        rate = np.where(moving, np.minimum(jump, 0.0), 0.0).max(-1) / self.dt
+        confirmed = (ranges < self.rmax) & (ranges >= self.radius) & (ranges >= np.repeat(before[:, 0], per) - gate)
         return np.repeat(rate, per), confirmed
 
     def clearance(self, ranges, prev, pose, prev_pose, bodies) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -292,6 +292,53 @@ def test_exported_stack_with_the_scan_filter_equals_the_jax_stack(scan_rollout, 
         pol.command(pol(r["obs"][0]))
 
 
+def test_exported_scan_filter_equals_the_jax_filter_with_realistic_sensors(scan_rollout, tmp_path):
+    """With env.sensors=realistic (range-noise deadband, second-nearest sector ranges) the NumPy filter
+    gives the JAX filter's twist within 1e-5 on the recorded inputs read through the realistic sensor
+    model (noise, dropped and spurious beams), and overrides exactly where it does."""
+    from otd3_jax.env import safety, sensors
+
+    overrides = ("env.safety_source=scan", "env.sensors=realistic")
+    r = scan_rollout
+    ex = export.load(os.path.join(PRETRAINED, SCAN_POLICY[0]), 0, overrides)
+    npz, _, _ = export.write_numpy(ex, str(tmp_path / "plus.npz"))
+    pol = _runtime(str(tmp_path)).Policy.load(npz)
+    assert pol.metadata["env"]["scan_filter"]["range_noise"] == [sensors.RANGE_STD, sensors.RANGE_REL]
+    p = export.env_params(C.validate(C.merge_overrides(policy_config(os.path.join(PRETRAINED, SCAN_POLICY[0])),
+                                                       list(overrides))))
+    levels = jnp.asarray(sensors.NOMINAL)
+    m = len(r["ranges"])
+
+    def read(x, k):
+        return jax.vmap(lambda rg, s: sensors.corrupt_scan(rg, s, levels, p.max_range))(
+            jnp.asarray(x), jnp.arange(m, dtype=jnp.uint32) + k)
+
+    ranges, prev = np.asarray(read(r["ranges"], 0)), np.asarray(read(r["prev_ranges"], 7919))
+    acts = np.asarray(ex.policy(ex.params, r["obs"]))
+    jax_body, _, jax_over, _ = jax.device_get(jax.jit(jax.vmap(
+        lambda a, rg, pr, q, qp: safety.scan_filter(rg, pr, q, qp, *kinematics.execute(a, p), p)))(
+        jnp.asarray(acts), ranges, prev, r["pose"], r["prev_pose"]))
+    got, over = [], []
+    for i in range(m):
+        body, _ = pol.command(acts[i], ranges=ranges[i], pose=r["pose"][i], prev_ranges=prev[i],
+                              prev_pose=r["prev_pose"][i])
+        got.append(body)
+        over.append(pol.last_overridden)
+    # Rows where two evade candidates tie to float32 rounding (opposite diagonals, clearances within
+    # 1e-5: float64 may pick the other) are left out of the twist comparison; they must be rare.
+    def tie(a, rg, pr, q, qp):
+        cands = safety.candidate_twists(*kinematics.execute(a, p), p)
+        _, steps, clear = safety.scan_clearance(rg, pr, q, qp, jnp.stack([b for b, _ in cands]), p)
+        top = jnp.sort(jnp.where(steps == jnp.max(steps), clear, -1e6))
+        return jax.lax.abs(top[-1] - top[-2]) < 1e-5
+
+    ties = np.asarray(jax.jit(jax.vmap(tie))(jnp.asarray(acts), ranges, prev, r["pose"], r["prev_pose"])) & jax_over
+    assert ties.sum() <= 3
+    np.testing.assert_allclose(np.asarray(got)[~ties], jax_body[~ties], rtol=0, atol=TOL)
+    np.testing.assert_array_equal(np.asarray(over), jax_over)
+    assert 0 < jax_over.sum() < m  # The filter acted, and not everywhere.
+
+
 @pytest.mark.slow  # Default-suite budget (issue 17): an env program of its own; -m slow runs it.
 def test_committed_scan_rollout_is_the_rollouts(scan_rollout):
     fresh = make_scan_rollout()

@@ -152,6 +152,69 @@ def test_spurious_short_return_is_unconfirmed_for_one_scan():
     assert not bool(f(spur, r)) and bool(f(spur, spur)) and not bool(f(r, r))
 
 
+def test_spurious_returns_and_a_dropped_beam_are_no_motion():
+    """A static scene read twice: one or two spurious short returns within the gate in a sector of the
+    current scan, or the sector's nearest beam dropped from the previous scan, give no closing rate
+    (a sector's nearest return alone read them as closing at up to 2.4 m/s); the same sector moved
+    0.15 m nearer in all its beams (a walker) does."""
+    p = make("eval-2", sensors="realistic", **SCAN).params
+    q = jnp.array([4.0, 4.0, 0.0])
+    r = lidar.scan(bare_scene(p, circles=[(5.15, 4.0, 0.25)]), q[:2], q[2], p.num_beams, p.max_range)
+    motion = jax.jit(lambda now, before: safety.scan_motion(now, before, q, q, p)[0])
+    assert float(jnp.min(motion(r, r))) == 0.0
+    assert float(r[2]) < 1.0 and float(r[20]) == p.max_range  # Beam 2 sees the disc; beam 20 sees nothing.
+    one = r.at[2].add(-0.3)
+    assert float(jnp.min(motion(one, r))) == 0.0
+    assert float(jnp.min(motion(one.at[4].add(-0.2), r))) == 0.0
+    assert float(jnp.min(motion(r.at[20].set(2.0), r))) == 0.0  # A spurious return where nothing was.
+    nearest = int(jnp.argmin(r[:9]))
+    assert float(jnp.min(motion(r, r.at[nearest].set(p.max_range)))) == 0.0
+    walker = r.at[:9].add(-0.15)  # Sector 0 (beams 0-8) 0.15 m nearer in one scan (0.25 s): 0.6 m/s.
+    np.testing.assert_allclose(np.asarray(motion(walker, r))[:9], -0.6, atol=1e-4)
+
+
+def realistic_readings(r: jax.Array, p: EnvParams, n: int, offset: int) -> jax.Array:
+    """n independent realistic readings (n, num_beams) of the true scan r (nominal levels, seeds offset.. offset + n)."""
+    levels = jnp.asarray(sensors.NOMINAL)
+    return jax.vmap(lambda s: sensors.corrupt_scan(r, s, levels, p.max_range))(jnp.arange(n, dtype=jnp.uint32) + offset)
+
+
+def test_realistic_noise_alone_on_a_static_scene_triggers_no_override():
+    """A standing robot 0.9 m from a disc, 200 pairs of realistic readings of the same static scene:
+    neither standing still nor creeping sideways at 0.3 m/s is ever overridden (before the deadband
+    and the three-nearest rate, 22 and 19 of the 200 were, measured 2026-12-18)."""
+    p = make("eval-2", sensors="realistic", **SCAN).params
+    q = jnp.array([4.0, 4.0, 0.0])
+    r = lidar.scan(bare_scene(p, circles=[(5.15, 4.0, 0.25)]), q[:2], q[2], p.num_beams, p.max_range)
+    now, prev = realistic_readings(r, p, 200, 0), realistic_readings(r, p, 200, 100_000)
+    for body in (jnp.zeros(3), jnp.array([0.0, 0.3, 0.0])):
+        over = jax.jit(jax.vmap(lambda a, b: safety.scan_filter(a, b, q, q, body, wheels_of(body, p), p)[2]))(now, prev)
+        assert int(over.sum()) == 0, body
+
+
+def test_pedestrian_walking_at_the_robot_is_evaded_with_realistic_sensors():
+    """As in the two-scan test above, through 20 realistic readings each: a pedestrian 0.5 m off
+    walking at the robot at 0.6 m/s is evaded in every one, away from it; standing there, never."""
+    p = make("eval-2", sensors="realistic", **SCAN).params
+    scene = bare_scene(p)
+    pose = jnp.array([4.0, 4.0, 0.3])
+
+    def scan_with_ped(x):
+        peds = make("eval-2").reset(jax.random.PRNGKey(0)).pipeline_state.peds
+        peds = peds.replace(pos=jnp.zeros_like(peds.pos).at[0].set([x, 4.0]), mask=jnp.arange(peds.mask.shape[0]) < 1)
+        return lidar.scan(scene, pose[:2], pose[2], p.num_beams, p.max_range, peds, p.ped_radius)
+
+    zero = jnp.zeros(3)
+    f = jax.jit(jax.vmap(lambda r, rp: safety.scan_filter(r, rp, pose, pose, zero, zero, p)))
+    near, before = realistic_readings(scan_with_ped(4.75), p, 20, 0), realistic_readings(scan_with_ped(4.9), p, 20, 500)
+    _, _, over, _ = f(near, realistic_readings(scan_with_ped(4.75), p, 20, 500))
+    assert int(over.sum()) == 0
+    b, _, over, _ = f(near, before)
+    assert bool(jnp.all(over))
+    world = np.asarray(jax.vmap(lambda x: kinematics.body_to_world(x, pose[2]))(b))
+    assert np.all(world[:, 0] < -0.1)  # Away from it (it comes from +x), straight or aslant.
+
+
 def test_scan_filter_under_jit_vmap(scan_env, scan_start):
     p = scan_env.params
     es = scan_start.pipeline_state

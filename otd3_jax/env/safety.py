@@ -16,10 +16,13 @@ The scan source (choices written down in docs/method.md, D6):
 - Returns are points: beam i at range r_i < max_range is the point at r_i along its beam from the
   odometry pose. Returns inside the robot's own disc (r < robot_radius) are self-hits and dropped.
 - Motion is a per-sector range rate: the previous scan's returns are moved into the current
-  robot frame by the two odometry poses (ego-motion compensation) and min-pooled into the
-  observation's sectors; a sector's rate is (now - before) / dt. A change larger than
-  GATE_SPEED * dt + TOLERANCE is an occlusion change (something came into or left the sector),
-  not motion, and gives rate 0. Returns are predicted to close in along their beam at their
+  robot frame by the two odometry poses (ego-motion compensation) and pooled into the
+  observation's sectors; a sector's rate is the least closing of the changes (now - before) / dt of
+  its RATE_ORDER nearest returns, j-th against j-th, so that a spurious return or a dropped beam
+  (which shift one scan's order statistics) reads as no motion. A change larger than
+  GATE_SPEED * dt + TOLERANCE is an occlusion change (something came into or left the sector), one
+  within DEADBAND_SIGMAS of the lidar's specified range noise is noise, one where either scan has no
+  return is unknown: each gives rate 0. Returns are predicted to close in along their beam at their
   sector's closing speed (rates > 0 count as 0: a receding return is treated as standing still).
 - A return much shorter than anything its sector held in the previous scan (by more than the same
   gate) is unconfirmed and ignored for that step: a spurious short return does not repeat, a real
@@ -32,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from otd3_jax.env import kinematics, lidar
+from otd3_jax.env import kinematics, lidar, sensors
 from otd3_jax.env.scene import FAR
 from otd3_jax.env.types import EnvParams
 
@@ -42,6 +45,14 @@ EVADE_DIRECTIONS = 8  # Candidate escape translations of the "evade" safety fall
 # of at most 1.0 m/s, `procgen-fast`); the robot's own motion is compensated by odometry.
 GATE_SPEED = 2.0
 TOLERANCE = 0.1  # m added to the gate: range noise (realistic sensors: ~0.03 m at 2 m).
+# A sector's range change smaller than this many standard deviations of the difference of two
+# readings (sqrt(2) x the range noise) is noise, not motion (realistic sensors: 0.085 m at 2 m,
+# i.e. walkers slower than 0.34 m/s there are predicted standing; the static check still sees them).
+DEADBAND_SIGMAS = 2.0
+# A sector's range rate is the least closing change of its three nearest returns (`scan_motion`):
+# realistic sensors put two spurious short returns into one of a scan's 40 nine-beam sectors in ~14 %
+# of scans (1 % per beam), three in ~0.3 %.
+RATE_ORDER = 3
 
 
 def candidate_twists(body: jax.Array, wheels: jax.Array, params: EnvParams) -> list[tuple[jax.Array, jax.Array]]:
@@ -98,11 +109,37 @@ def sectors(params: EnvParams) -> int:
     return params.obs_bins or params.num_beams
 
 
+def range_noise_spec(params: EnvParams) -> tuple[float, float]:
+    """(sigma at range 0 (m), sigma per metre of range) of the lidar's range noise, from its
+    specification (`sensors.RANGE_STD`, `RANGE_REL` with realistic sensors; 0, 0 with ideal ones): what
+    a driver reads in the datasheet, not the episode's drawn levels (`sensor_randomize` varies them
+    up to twice these)."""
+    return (sensors.RANGE_STD, sensors.RANGE_REL) if params.realistic else (0.0, 0.0)
+
+
+def range_noise(r: jax.Array, params: EnvParams) -> jax.Array:
+    """The lidar's range noise sigma (m) at ranges r (`range_noise_spec`)."""
+    std, rel = range_noise_spec(params)
+    return std + rel * r
+
+
+def nearest(values: jax.Array, member: jax.Array, fill: float, k: int) -> jax.Array:
+    """The k smallest (S, k), ascending, of values (S, N) where member (S, N); `fill` where fewer."""
+    return -jax.lax.top_k(-jnp.where(member, values, fill), k)[0]
+
+
+def rate_order(params: EnvParams) -> int:
+    """Which nearest return of a sector (1-based) its range rate follows: RATE_ORDER, or every return
+    a sector has when it has fewer beams."""
+    return min(RATE_ORDER, params.num_beams // sectors(params))
+
+
 def previous_in_frame(prev_ranges: jax.Array, prev_pose: jax.Array, pose: jax.Array,
-                      params: EnvParams) -> jax.Array:
+                      params: EnvParams) -> tuple[jax.Array, jax.Array]:
     """The previous scan (num_beams,) taken at prev_pose (3,), seen from `pose` (3,): its returns moved
-    into the current robot frame and min-pooled into `sectors(params)` sectors, (S,) m (max_range
-    where none falls)."""
+    into the current robot frame and pooled into `sectors(params)` sectors: the rate_order(params)
+    nearest returns of each, (S, rate_order) m ascending (max_range where none falls; dropped beams
+    are no return)."""
     n, s_count, rmax = params.num_beams, sectors(params), params.max_range
     ang = jnp.asarray(lidar.beam_angles(n), jnp.float32)
     hit = prev_ranges < rmax
@@ -115,22 +152,34 @@ def previous_in_frame(prev_ranges: jax.Array, prev_pose: jax.Array, pose: jax.Ar
     bearing = jnp.arctan2(ly, lx) % (2.0 * np.pi)
     sector = jnp.minimum(jnp.floor(bearing * (s_count / (2.0 * np.pi))).astype(jnp.int32), s_count - 1)
     member = (sector[None, :] == jnp.arange(s_count, dtype=jnp.int32)[:, None]) & hit[None, :]  # (S, num_beams)
-    return jnp.min(jnp.where(member, rho[None, :], rmax), axis=1)
+    return nearest(jnp.broadcast_to(rho[None, :], member.shape), member, rmax, rate_order(params))
 
 
 def scan_motion(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, prev_pose: jax.Array,
                 params: EnvParams) -> tuple[jax.Array, jax.Array]:
     """(closing rate per beam (num_beams,) m/s, <= 0; confirmed (num_beams,) bool): which of the
-    current returns count as obstacles and how fast they come nearer, from the two scans and poses."""
-    n, s_count = params.num_beams, sectors(params)
-    before = previous_in_frame(prev_ranges, prev_pose, pose, params)  # (S,)
-    now = lidar.pool_sectors(ranges, s_count) if s_count < n else ranges
-    gate = GATE_SPEED * params.dt + TOLERANCE
-    jump = now - before
-    rate = jnp.where(jnp.abs(jump) <= gate, jnp.minimum(jump, 0.0) / params.dt, 0.0)  # (S,)
+    current returns count as obstacles and how fast they come nearer, from the two scans and poses.
+
+    A sector's rate is the least closing of the changes of its rate_order nearest returns, j-th now
+    against j-th before (`rate_order`): a real object (a pedestrian covers 8 or more beams at 3.5 m)
+    moves all of them, while a spurious short return or a dropped beam shifts the order statistics of
+    one scan only, which makes some change positive or of another size. Each change counts as zero
+    when it is an occlusion change (beyond the gate), within DEADBAND_SIGMAS standard deviations of
+    the difference of two noisy readings (`range_noise`), or where either scan lacks that return
+    (unknown, not motion). A return counts (confirmed) unless it is shorter by more than the gate
+    than the nearest return its sector held in the previous scan."""
+    n, s_count, k = params.num_beams, sectors(params), rate_order(params)
     per_beam = n // s_count
+    before = previous_in_frame(prev_ranges, prev_pose, pose, params)  # (S, k)
+    now = nearest(ranges.reshape(s_count, per_beam), jnp.ones((s_count, per_beam), bool), params.max_range, k)
+    gate = GATE_SPEED * params.dt + TOLERANCE
+    jump = now - before  # (S, k)
+    deadband = DEADBAND_SIGMAS * np.sqrt(2.0) * range_noise(jnp.minimum(now, before), params)
+    seen = (now < params.max_range) & (before < params.max_range)
+    moving = seen & (jnp.abs(jump) <= gate) & (jnp.abs(jump) > deadband)
+    rate = jnp.max(jnp.where(moving, jnp.minimum(jump, 0.0), 0.0), axis=-1) / params.dt  # (S,)
     confirmed = (ranges < params.max_range) & (ranges >= params.robot_radius) & (
-        ranges >= jnp.repeat(before, per_beam) - gate)
+        ranges >= jnp.repeat(before[:, 0], per_beam) - gate)
     return jnp.repeat(rate, per_beam), confirmed
 
 
