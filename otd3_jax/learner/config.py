@@ -160,6 +160,24 @@ class CurriculumConfig:
 
 
 @dataclass(frozen=True)
+class DistributedConfig:
+    """Several processes training one run on JAX's distributed runtime (docs/distributed.md).
+
+    Off by default: one process, nothing initialised. With a coordinator (or `auto`), `run` calls
+    `jax.distributed.initialize` before any JAX computation, and one program runs over the global
+    mesh of every process's devices. These keys say how a run is launched, not what it trains: a
+    resume may give them anew (a new port), but not a different process count (`run.plan_resume`).
+    """
+
+    coordinator: str = ""  # HOST:PORT of process 0's coordination service ("" = one process, unless auto).
+    num_processes: int = 1  # Processes in the run (all of them, over every host).
+    process_id: int = 0  # This process's index, in [0, num_processes); process 0 writes the run directory.
+    # Let `jax.distributed.initialize()` read the three keys above from SLURM / Open MPI / Kubernetes
+    # variables (they must then be left at their defaults).
+    auto: bool = False
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Everything a run needs; saved as `config.yaml` in the run directory."""
 
@@ -193,6 +211,7 @@ class TrainConfig:
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     her: HerConfig = field(default_factory=HerConfig)
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    distributed: DistributedConfig = field(default_factory=DistributedConfig)
 
 
 def scenario_names(scenario: str) -> list[str]:
@@ -324,7 +343,31 @@ def validate(cfg: TrainConfig) -> TrainConfig:
            cfg.curriculum.first_fraction)
     _check("curriculum.first_episodes", cfg.curriculum.first_episodes is None or cfg.curriculum.first_episodes >= 0,
            ">= 0 or null (legacy; use first_fraction)", cfg.curriculum.first_episodes)
+    _check_distributed(cfg)
     return cfg
+
+
+def _check_distributed(cfg: TrainConfig) -> None:
+    """The distributed keys, as far as they can be checked before JAX starts (the global device count
+    is known only then: `learner.distributed.check_layout`)."""
+    d = cfg.distributed
+    host, _, port = d.coordinator.rpartition(":")
+    _check("distributed.coordinator", not d.coordinator or (bool(host) and port.isdigit() and 0 < int(port) < 65536),
+           "HOST:PORT (e.g. 127.0.0.1:12345), or empty", d.coordinator)
+    _check("distributed.num_processes", d.num_processes >= 1, ">= 1", d.num_processes)
+    _check("distributed.process_id", 0 <= d.process_id < d.num_processes,
+           f"in [0, distributed.num_processes={d.num_processes})", d.process_id)
+    _check("distributed.num_processes", d.num_processes == 1 or bool(d.coordinator) or d.auto,
+           "1 without distributed.coordinator (or distributed.auto=true)", d.num_processes)
+    _check("distributed.auto", not (d.auto and (d.coordinator or d.num_processes != 1 or d.process_id)),
+           "false when distributed.coordinator, num_processes or process_id is given (auto reads them from the "
+           "cluster's variables)", d.auto)
+    if d.coordinator or d.auto:
+        _check("num_seeds", cfg.num_seeds == 1, "1 in a distributed run (several seeds are vmapped on one device)",
+               cfg.num_seeds)
+    _check("num_envs", cfg.num_envs % d.num_processes == 0,
+           f"divisible by distributed.num_processes ({d.num_processes}): every process steps its own share",
+           cfg.num_envs)
 
 
 def _check_form(pairs: list[str], what: str) -> None:

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from otd3_jax.learner import config
+from otd3_jax.learner import distributed as dist
 from otd3_jax.learner import train
 
 # The keys a resume may change. They set how long the run goes on, how often it is evaluated and
@@ -46,6 +47,9 @@ from otd3_jax.learner import train
 RESUME_OVERRIDES = ("total_steps", "eval_every", "eval_envs", "eval_targets", "eval_steps",
                     "checkpoint_every", "checkpoint_buffer", "keep_checkpoints", "progress")
 _PLACE_KEYS = ("run_dir", "resume")  # Where a run lives, not what it trains.
+# How a run's processes find each other (a new port on every launch), not what it trains: a resume
+# may give them anew. The process count itself must stay (checked against the checkpoint in `run`).
+_LAUNCH_KEYS = tuple(f"distributed.{f.name}" for f in dataclasses.fields(config.DistributedConfig))
 
 
 class NonFiniteError(FloatingPointError):
@@ -87,31 +91,48 @@ def _unflat(flat: dict, template):
 def _write_marker(run_dir: str, chunk_idx: int, with_buffer: bool, policy: bool) -> None:
     """Atomically point `latest.json` at checkpoint `chunk_idx` (path relative to the run dir).
 
-    `policy`: `policy/` holds this checkpoint's parameters (saved at a run's last chunk)."""
+    `policy`: `policy/` holds this checkpoint's parameters (saved at a run's last chunk). `processes`:
+    how many processes saved it (a resume must have as many). Process 0 alone writes it."""
+    if not dist.is_primary():
+        return
     root = os.path.join(run_dir, "checkpoints")
     tmp = os.path.join(root, "latest.json.tmp")
+    mark = {"chunk": chunk_idx, "path": os.path.join("checkpoints", f"{chunk_idx:06d}"), "buffer": with_buffer,
+            "policy": policy}
+    if jax.process_count() > 1:  # One-process markers stay as they were (old markers hold no count either).
+        mark["processes"] = jax.process_count()
     with open(tmp, "w") as f:
-        json.dump({"chunk": chunk_idx, "path": os.path.join("checkpoints", f"{chunk_idx:06d}"),
-                   "buffer": with_buffer, "policy": policy}, f)
+        json.dump(mark, f)
     os.replace(tmp, os.path.join(root, "latest.json"))  # Atomic: the marker only names complete saves.
 
 
 def save_checkpoint(run_dir: str, chunk_idx: int, ts: train.TrainState, with_buffer: bool, policy: bool = False,
                     keep: int = 0) -> str:
     """Save the whole state (buffer optional), mark it as the latest good checkpoint, then delete all
-    but the `keep` newest checkpoints up to this one (0: keep all)."""
+    but the `keep` newest checkpoints up to this one (0: keep all).
+
+    With several processes every one calls this: orbax writes each array's shards from the process
+    that holds them (the buffer's copies from their owners, replicated arrays once) and synchronises
+    them; process 0 alone clears an old checkpoint of this chunk, writes the marker and prunes."""
     path = os.path.join(os.path.abspath(run_dir), "checkpoints", f"{chunk_idx:06d}")
-    if os.path.exists(path):
-        shutil.rmtree(path)
+    _clear(path)
     ck = _checkpointer()
     ck.save(os.path.join(path, "state"), _flat(ts.replace(buffer=None)))
     if with_buffer:
         ck.save(os.path.join(path, "buffer"), _flat(ts.buffer))
     ck.wait_until_finished()
     _write_marker(run_dir, chunk_idx, with_buffer, policy)
-    if keep:
+    if keep and dist.is_primary():
         _prune_checkpoints(run_dir, chunk_idx, keep)
     return path
+
+
+def _clear(path: str) -> None:
+    """Process 0 deletes `path` if it exists (orbax refuses to save over it); the others wait for it, so
+    that none sees the old folder and refuses alone."""
+    if dist.is_primary() and os.path.exists(path):
+        shutil.rmtree(path)
+    dist.barrier(f"clear {path}")
 
 
 def _prune_checkpoints(run_dir: str, chunk_idx: int, keep: int) -> None:
@@ -147,7 +168,10 @@ def restore_checkpoint(run_dir: str, template: train.TrainState) -> tuple[train.
     if mark is None:
         raise ValueError(f"resume={run_dir!r}: no checkpoint found (expected {run_dir}/checkpoints/latest.json)")
     ck = _checkpointer()
-    abstract = lambda t: jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), _flat(t))  # noqa: E731
+    # With the template's shardings every process reads only the shards it holds (a multi-process
+    # template's arrays are not whole on any one process).
+    abstract = lambda t: jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding),  # noqa: E731
+                                      _flat(t))
     no_buf = template.replace(buffer=None)
     state = _unflat(ck.restore(os.path.join(mark["path"], "state"), abstract(no_buf)), no_buf)
     buf = template.buffer
@@ -172,10 +196,11 @@ class Resume:
 
 
 def config_changes(old: config.TrainConfig, new: config.TrainConfig) -> dict[str, tuple[Any, Any]]:
-    """The keys (dotted) whose values differ, with (old, new); where a run lives (run_dir, resume) aside."""
+    """The keys (dotted) whose values differ, with (old, new); where a run lives (run_dir, resume) and how
+    its processes meet (distributed.*) aside."""
     a, b = config.flat_config(old), config.flat_config(new)
     return {k: (a.get(k), b.get(k)) for k in sorted(a.keys() | b.keys())
-            if k not in _PLACE_KEYS and (k in a, a.get(k)) != (k in b, b.get(k))}
+            if k not in _PLACE_KEYS + _LAUNCH_KEYS and (k in a, a.get(k)) != (k in b, b.get(k))}
 
 
 def _checked_marker(run_dir: str) -> dict:
@@ -215,7 +240,27 @@ def plan_resume(cfg: config.TrainConfig) -> Resume:
         raise ValueError(f"resume={run_dir!r} cannot change {listed}: the run would no longer be the one saved "
                          f"(allowed on resume: {', '.join(RESUME_OVERRIDES)})")
     resumed = train.replace_config(saved, **{k: new for k, (_, new) in changed.items()})
-    return Resume(run_dir, saved, resumed, changed, mark)
+    # How this launch's processes meet comes from this command line, never from the saved file.
+    return Resume(run_dir, saved, dataclasses.replace(resumed, distributed=cfg.distributed), changed, mark)
+
+
+def check_processes(plan: Resume) -> None:
+    """ValueError unless this run has as many processes as saved the checkpoint it resumes: the buffer's
+    shards and each process's env copies belong to that layout. Needs JAX's runtime started."""
+    saved, now = int(plan.mark.get("processes", 1)), jax.process_count()
+    if saved != now:
+        raise ValueError(f"resume={plan.run_dir!r}: its checkpoint {plan.mark['chunk']} was saved by {saved} "
+                         f"process{'es' * (saved != 1)}, and this run has {now}; resume it with {saved} (python -m "
+                         f"experiments.launch processes={saved} -- resume=...)" if saved > 1 else
+                         f"resume={plan.run_dir!r}: its checkpoint {plan.mark['chunk']} was saved by 1 process, and "
+                         f"this run has {now}; resume it with one (python -m experiments.train resume=...)")
+
+
+def _as_saved(cfg: config.TrainConfig) -> str:
+    """`cfg` as config.yaml holds it: the distributed keys at their defaults, since they say how one launch
+    met (its port, this process's index), not what the run trains; the checkpoints' marker keeps the
+    process count, and a resume is told how to meet again."""
+    return config.to_yaml(dataclasses.replace(cfg, distributed=config.DistributedConfig()))
 
 
 def resume_config(run_dir: str, overrides: Sequence[str] = ()) -> config.TrainConfig:
@@ -285,10 +330,12 @@ def _reopen(plan: Resume, log) -> str:
         f"-----------------------")
     if train.length_note(cfg):
         log(train.length_note(cfg))
+    if not dist.is_primary():  # Process 0 writes the run directory.
+        return plan.run_dir
     if plan.changed:
         log("changed on resume: " + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in plan.changed.items()))
         with open(os.path.join(plan.run_dir, "config.yaml"), "w") as f:
-            f.write(config.to_yaml(cfg))
+            f.write(_as_saved(cfg))
     dropped = _drop_rows_after(os.path.join(plan.run_dir, "metrics.jsonl"), chunk_idx)
     if dropped:
         log(f"dropped {dropped} metrics.jsonl rows after chunk {chunk_idx} (they are trained again)")
@@ -308,15 +355,16 @@ def _reopen(plan: Resume, log) -> str:
 
 
 def _start(cfg: config.TrainConfig, log) -> str:
-    """Create a new run's directory and write its config.yaml; returns the directory."""
+    """Create a new run's directory and write its config.yaml (process 0); returns the directory."""
     run_dir = cfg.run_dir
-    os.makedirs(run_dir, exist_ok=True)
-    resolved = config.to_yaml(cfg)
-    log(f"run_dir: {run_dir}\n--- resolved config ---\n{resolved}-----------------------")
+    log(f"run_dir: {run_dir}\n--- resolved config ---\n{config.to_yaml(cfg)}-----------------------")
     if train.length_note(cfg):
         log(train.length_note(cfg))
-    with open(os.path.join(run_dir, "config.yaml"), "w") as f:
-        f.write(resolved)
+    if dist.is_primary():
+        os.makedirs(run_dir, exist_ok=True)
+        with open(os.path.join(run_dir, "config.yaml"), "w") as f:
+            f.write(_as_saved(cfg))
+    dist.barrier("run directory")  # The others save into it (orbax) only once it exists.
     return run_dir
 
 
@@ -327,14 +375,15 @@ def save_policy(run_dir: str, params: dict, cfg: config.TrainConfig, env=None) -
     user's brax Env the run trained on (None: ours, built from the config); for one, `env.json`
     records its class and sizes, and `load_policy` then needs the env passed again."""
     path = os.path.abspath(os.path.join(run_dir, "policy"))
-    if os.path.exists(path):
-        shutil.rmtree(path)
+    _clear(path)
     ck = _checkpointer()
     key = "q" if cfg.algo == "dqn" else "actor"
-    ck.save(os.path.join(path, "params"), {key: params[key]})
+    ck.save(os.path.join(path, "params"), {key: params[key]})  # Every process calls it (orbax syncs them).
     ck.wait_until_finished()
+    if not dist.is_primary():
+        return path
     with open(os.path.join(path, "config.yaml"), "w") as f:
-        f.write(config.to_yaml(cfg))
+        f.write(_as_saved(cfg))
     if env is not None:
         with open(os.path.join(path, ENV_FILE), "w") as f:
             json.dump(_env_record(env), f)
@@ -405,9 +454,10 @@ def _finite(tree) -> bool:
     return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating))
 
 
-def default_run_dir(cfg: config.TrainConfig) -> str:
+def default_run_dir(cfg: config.TrainConfig, when: float | None = None) -> str:
+    """runs/<algo>-<scenario>-s<seed>-<local time of `when` (default: now)>."""
     scen = "+".join(os.path.splitext(os.path.basename(n))[0] for n in config.scenario_names(cfg.scenario))
-    return os.path.join("runs", f"{cfg.algo}-{scen}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
+    return os.path.join("runs", f"{cfg.algo}-{scen}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S', time.localtime(when))}")
 
 
 def enable_compilation_cache() -> None:
@@ -420,7 +470,8 @@ def enable_compilation_cache() -> None:
 
 def _jitted(cfg: config.TrainConfig, train_keys: jax.Array, log, env=None, eval_env=None):
     """Jitted (init, chunk, evaluate) over the run's seeds: vmapped for several seeds, else sharded
-    over the local devices' 'data' mesh when there are several. Builds; compiles nothing."""
+    over the global devices' 'data' mesh (every process's) when there are several. Builds; compiles
+    nothing."""
     mesh = train.data_mesh(cfg.num_envs) if cfg.num_seeds == 1 else None  # Seeds are vmapped on one device.
     tr = train.make_trainer(cfg, mesh, env=env, eval_env=eval_env)
     if cfg.num_seeds > 1:
@@ -430,7 +481,7 @@ def _jitted(cfg: config.TrainConfig, train_keys: jax.Array, log, env=None, eval_
     if mesh is None:
         return jax.jit(init), jax.jit(chunk, donate_argnums=0), jax.jit(evaluate)
     shard = tr.state_sharding(jax.eval_shape(init, train_keys))
-    log(f"data parallel over {mesh.devices.size} devices: {cfg.num_envs // mesh.devices.size} copies each")
+    log(f"data parallel over {dist.layout()}: {cfg.num_envs // mesh.devices.size} copies each")
     return (jax.jit(init, out_shardings=shard),
             jax.jit(chunk, in_shardings=(shard,), out_shardings=(shard, None), donate_argnums=0), jax.jit(evaluate))
 
@@ -466,20 +517,35 @@ def _log_row(row: dict, metrics_path: str, writer) -> None:
             writer.add_scalar(k, v, row["env_steps"])
 
 
+class _NoWriter:
+    """The TensorBoard writer of a process other than 0: process 0 alone writes tb/."""
+
+    def add_scalar(self, *args) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 def _train(cfg: config.TrainConfig, run_dir: str, ts: train.TrainState, chunks: range, chunk, evaluate, log,
            progress_fn=None, env=None):
     """Train `chunks`, logging every one and evaluating and checkpointing on cadence (and at the
     run's last chunk, which also saves the policy). `progress_fn(env_steps, row)` after each
     evaluation, with a copy of that chunk's metrics.jsonl row. `env`: a user's env (see
-    `save_policy`). Returns (state, last evaluation)."""
+    `save_policy`). Returns (state, last evaluation).
+
+    With several processes every one runs this loop (the chunks, evaluations and checkpoints are
+    collective programs); process 0 alone shows the bar, writes metrics.jsonl and TensorBoard and
+    calls `progress_fn`."""
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
     S, per_chunk, n_chunks = cfg.num_seeds, cfg.chunk_steps * cfg.num_envs, train.num_chunks(cfg)
+    primary = dist.is_primary()
     metrics_path = os.path.join(run_dir, "metrics.jsonl")
-    writer = SummaryWriter(os.path.join(run_dir, "tb"))
+    writer = SummaryWriter(os.path.join(run_dir, "tb")) if primary else _NoWriter()
     bar = tqdm(total=n_chunks * per_chunk, initial=chunks.start * per_chunk, unit="step", unit_scale=True,
-               disable=not cfg.progress, dynamic_ncols=True, desc=cfg.algo)
+               disable=not (cfg.progress and primary), dynamic_ncols=True, desc=cfg.algo)
     last_eval: dict = {}
     t_start = time.perf_counter()
     try:
@@ -503,8 +569,9 @@ def _train(cfg: config.TrainConfig, run_dir: str, ts: train.TrainState, chunks: 
                     per_seed.update({f"eval/{k}": [float(x) for x in np.ravel(v)] for k, v in ev.items()})
             if S > 1:
                 row["per_seed"] = per_seed
-            _log_row(row, metrics_path, writer)
-            if progress_fn is not None and any(k.startswith("eval/") for k in row):
+            if primary:
+                _log_row(row, metrics_path, writer)
+            if primary and progress_fn is not None and any(k.startswith("eval/") for k in row):
                 progress_fn(row["env_steps"], json.loads(json.dumps(row)))  # The row as metrics.jsonl holds it.
             bar.update(per_chunk)
             bar.set_postfix(sps=f"{row['perf/env_steps_per_s']:.0f}", success=f"{row['training/success_rate']:.2f}",
@@ -536,11 +603,19 @@ def run(cfg: config.TrainConfig, log=print, progress_fn=None, env=None, eval_env
     Returns:
       {"eval": the final evaluation (mean over seeds), "run_dir", "state": the final TrainState, or
       None when a resumed run had nothing left to train}.
+    With `cfg.distributed` set, this process is one of several (docs/distributed.md): JAX's
+    distributed runtime starts here, before any JAX computation; every process calls `run` with the
+    same config but its own `distributed.process_id`, steps its own share of the env copies, and
+    returns the same "eval"; its "state" holds global arrays of which it has its own shards.
+
     Raises:
       ValueError: a config or resume that cannot run, before anything is compiled or written.
       NonFiniteError: a NaN/Inf loss or parameter; the last good checkpoint is kept.
     """
+    dist.initialize(cfg.distributed)  # Before anything touches JAX (it fixes the devices).
     plan = plan_resume(cfg) if cfg.resume else None
+    if plan is not None:
+        check_processes(plan)
     start_chunk = 0 if plan is None else int(plan.mark["chunk"]) + 1
     cfg = cfg if plan is None else plan.config
     n_chunks = train.num_chunks(cfg)
@@ -552,10 +627,12 @@ def run(cfg: config.TrainConfig, log=print, progress_fn=None, env=None, eval_env
                 "state": None}
 
     enable_compilation_cache()
+    dist.check_layout(cfg)
     train_keys, eval_keys = run_keys(cfg.seed, cfg.num_seeds)
     init, chunk, evaluate = _jitted(cfg, train_keys, log, env, eval_env)
     if plan is None:
-        cfg = dataclasses.replace(cfg, run_dir=cfg.run_dir or default_run_dir(cfg))
+        # Process 0's clock names a default run directory: every process must write into the same one.
+        cfg = dataclasses.replace(cfg, run_dir=cfg.run_dir or default_run_dir(cfg, dist.broadcast_int(int(time.time()))))
     run_dir = _start(cfg, log) if plan is None else _reopen(plan, log)
     t_start = time.perf_counter()
     ts = init(train_keys)

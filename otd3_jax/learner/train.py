@@ -71,12 +71,17 @@ class Trainer(NamedTuple):
 
 
 def data_mesh(num_envs: int, devices=None):
-    """A 1-D 'data' mesh over all local devices (None for one device); num_envs must divide."""
-    devices = jax.local_devices() if devices is None else devices
+    """A 1-D 'data' mesh over the global devices, every process's (None for one device); num_envs must divide.
+
+    `jax.devices()` lists process 0's devices first, then process 1's, ...: process p's devices hold
+    a contiguous block of the env copies (global copy index = p x copies per process + local index).
+    On one process it is `jax.local_devices()`, the mesh this trainer always had.
+    """
+    devices = jax.devices() if devices is None else devices
     if len(devices) <= 1:
         return None
     if num_envs % len(devices):
-        raise ValueError(f"num_envs={num_envs} must be divisible by the number of devices ({len(devices)})")
+        raise ValueError(f"num_envs={num_envs} must be divisible by the global device count ({len(devices)})")
     return jax.sharding.Mesh(devices, ("data",))
 
 
