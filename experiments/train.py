@@ -63,6 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    import jax
+
+    from otd3_jax.learner import distributed
     from otd3_jax.learner.run import NonFiniteError, run
 
     try:
@@ -72,6 +75,12 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except jax.errors.JaxRuntimeError as e:
+        if not distributed.enabled(cfg.distributed):
+            raise
+        # A peer died mid-collective: say which, then exit non-zero (the runtime's shutdown follows).
+        print(f"error: {distributed.lost_message(e)}", file=sys.stderr, flush=True)
+        return 3
     return 0
 
 

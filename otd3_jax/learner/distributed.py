@@ -94,3 +94,37 @@ def broadcast_int(value: int) -> int:
     from jax.experimental import multihost_utils
 
     return int(multihost_utils.broadcast_one_to_all(np.int32(value)))
+
+
+def lost_processes() -> list[int] | None:
+    """The processes JAX's runtime has declared lost (they stopped sending heartbeats), asked after a
+    collective failed; None when the coordination service itself (in process 0) cannot be reached.
+
+    The runtime answers once it has decided about every process, so this may wait up to
+    HEARTBEAT_TIMEOUT_S for a process that died a moment ago.
+    """
+    from jax._src import distributed as jax_distributed
+
+    client = jax_distributed.global_state.client
+    if client is None:
+        return []
+    everyone = list(range(jax.process_count()))
+    try:
+        live = client.get_live_nodes(everyone)
+    except Exception:  # noqa: BLE001 - any failure to reach the service means it is gone.
+        return None
+    return [p for p in everyone if p not in live]
+
+
+def lost_message(error: Exception) -> str:
+    """A line naming the lost process(es) for `error`, a collective that failed in a distributed run."""
+    first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+    me = jax.process_index()
+    lost = lost_processes()
+    if lost is None:
+        who = "process 0 (it runs the coordination service) is unreachable: it was lost"
+    elif lost:
+        who = f"process{'es' * (len(lost) > 1)} {', '.join(map(str, lost))} stopped sending heartbeats: lost"
+    else:
+        who = "no process is reported lost"
+    return f"process {me} of {jax.process_count()}: a collective failed ({first}); {who}"
