@@ -19,6 +19,13 @@
 
     python -m experiments.bench_train --num-envs 1024 4096 --algo otd3 --chunk-steps 20 --repeats 3
 
+3. Processes (`--processes 1 2`): the training measurement of 1. over D = max(--processes) devices laid
+   out as P processes x D / P devices for each P given (1 process x 2 forced CPU devices, 2 processes
+   x 1 device over gloo): every layout a fresh set of subprocesses on 127.0.0.1 (JAX's distributed
+   runtime, `otd3_jax.learner.distributed`), the chunk jitted as `run` jits it (global 'data' mesh,
+   state donated). On one machine the difference is what the cross-process collectives cost.
+   The last lines then are `env_steps_per_s_<N>_p<P>=` and `updates_per_s_<N>_p<P>=`.
+
 Timings are wall-clock on whatever JAX backend is default (CPU here). The last lines are
 `key=value`: `env_steps_per_s_<N>=`, `updates_per_s_<N>=` for each N, `chunk_compile_s=` (the largest
 over N), `buffer_us_10k=`, `buffer_us_1m=`, `buffer_ratio=`.
@@ -86,6 +93,57 @@ def bench_training(algo: str, num_envs: int, chunk_steps: int, repeats: int, see
           f"{cfg.learner.updates_per_step} buffer_columns={ts.buffer.columns} fill_chunks={fills}")
     return dict(env_steps_per_s=steps_per_chunk / best, updates_per_s=upd_per_chunk / best,
                 chunk_compile_s=compile_s, obs_dim=tr.env.observation_size)
+
+
+def bench_layout(algo: str, num_envs: int, chunk_steps: int, repeats: int, seed: int, extra: list[str],
+                 distributed: list[str]) -> dict[str, float] | None:
+    """In one of the processes of a layout: best-of-`repeats` chunk throughput, the chunk jitted as
+    `run` jits it over the global mesh. Returns the numbers on process 0, None on the others."""
+    from otd3_jax.learner import distributed as dist
+    from otd3_jax.learner import run as R
+    from otd3_jax.learner.config import parse_overrides
+
+    cfg = parse_overrides([f"algo={algo}", f"num_envs={num_envs}", "learning_starts=0", f"chunk_steps={chunk_steps}",
+                           "curriculum.enabled=false", *extra, *distributed])
+    dist.initialize(cfg.distributed)
+    dist.check_layout(cfg)
+    keys, _ = R.run_keys(cfg.seed, 1)
+    init, chunk, _ = R._jitted(cfg, keys, log=lambda s: None)
+    ts = init(keys)
+    (ts, _), first_s = _timed(lambda: chunk(ts))  # Compile + one chunk.
+    while int(buffer.size(ts.buffer)) < cfg.learner.batch_size:  # Small N: fill one batch first.
+        ts, _ = jax.block_until_ready(chunk(ts))
+    best, u0, e0 = float("inf"), int(ts.updates), int(ts.env_steps)
+    for _ in range(repeats):
+        (ts, _), dt = _timed(lambda: chunk(ts))
+        best = min(best, dt)
+    out = dict(env_steps_per_s=(int(ts.env_steps) - e0) / repeats / best,
+               updates_per_s=(int(ts.updates) - u0) / repeats / best, first_chunk_s=first_s)
+    return out if dist.is_primary() else None
+
+
+def run_layout(processes: int, devices: int, args: argparse.Namespace, num_envs: int) -> dict[str, float]:
+    """`bench_layout` in `processes` fresh subprocesses of `devices` CPU devices each; process 0's numbers."""
+    import json
+    import subprocess
+    import sys
+
+    from experiments import launch
+
+    port = launch.free_port()
+    worker = [sys.executable, "-m", "experiments.bench_train", "--layout-worker", "--algo", args.algo,
+              "--num-envs", str(num_envs), "--chunk-steps", str(args.chunk_steps), "--repeats", str(args.repeats),
+              "--seed", str(args.seed), "--set", *args.set]
+    meet = lambda i: [f"distributed.coordinator=127.0.0.1:{port}", f"distributed.num_processes={processes}",  # noqa: E731
+                      f"distributed.process_id={i}"] if processes > 1 else []
+    procs = [subprocess.Popen([*worker, *meet(i)], env=launch.process_env(i, devices, gpu=False),
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(processes)]
+    outs = [p.communicate()[0] for p in procs]
+    for i, (p, out) in enumerate(zip(procs, outs)):
+        if p.returncode:
+            raise RuntimeError(f"layout {processes} x {devices}: process {i} exited with {p.returncode}:\n{out[-3000:]}")
+    line = [x for x in outs[0].splitlines() if x.startswith("LAYOUT ")][-1]
+    return json.loads(line[len("LAYOUT "):])
 
 
 def _buffer_inputs(num_envs: int, obs_dim: int, act_dim: int, key: jax.Array) -> dict[str, jax.Array]:
@@ -199,7 +257,21 @@ def main() -> None:
                     help="more training overrides, e.g. learner.updates_per_step=0 (env-only baseline)")
     ap.add_argument("--skip-train", action="store_true", help="only the buffer benchmark")
     ap.add_argument("--skip-buffer", action="store_true", help="only the training benchmark")
-    args = ap.parse_args()
+    ap.add_argument("--processes", type=int, nargs="+", default=[],
+                    help="process counts to compare over max(P) devices, e.g. 1 2 (replaces 1. and 2.)")
+    ap.add_argument("--layout-worker", action="store_true", help=argparse.SUPPRESS)  # One process of --processes.
+    args, rest = ap.parse_known_args()
+    if args.layout_worker:  # Distributed keys come after --set's overrides.
+        import json
+
+        out = bench_layout(args.algo, args.num_envs[0], args.chunk_steps, args.repeats, args.seed,
+                           [a for a in args.set if not a.startswith("distributed.")],
+                           [a for a in args.set + rest if a.startswith("distributed.")])
+        if out is not None:
+            print("LAYOUT " + json.dumps(out), flush=True)
+        return
+    if rest:
+        ap.error(f"unrecognized arguments: {' '.join(rest)}")
     for name in ("chunk_steps", "repeats", "buffer_repeats", "buffer_envs", "obs_dim", "act_dim", "batch",
                  "buffer_iters"):
         if getattr(args, name) < 1:
@@ -208,6 +280,23 @@ def main() -> None:
         ap.error(f"--num-envs {args.num_envs}: every value must be >= 1")
 
     t_start = time.perf_counter()
+    if args.processes:
+        if any(p < 1 for p in args.processes) or any(max(args.processes) % p for p in args.processes):
+            ap.error(f"--processes {args.processes}: each must be >= 1 and divide the largest")
+        total = max(args.processes)
+        print(f"PROCESSES {args.processes} over {total} CPU devices, cores={os.cpu_count()} jax={jax.__version__} "
+              f"algo={args.algo} chunk_steps={args.chunk_steps} repeats={args.repeats}")
+        results = []
+        for n in args.num_envs:
+            for p in args.processes:
+                r = run_layout(p, total // p, args, n)
+                print(f"  N={n}: {p} process(es) x {total // p} device(s): {r['env_steps_per_s']:,.0f} env steps/s, "
+                      f"{r['updates_per_s']:,.1f} updates/s (first chunk, with compile: {r['first_chunk_s']:.1f} s)")
+                results += [f"env_steps_per_s_{n}_p{p}={r['env_steps_per_s']:.1f}",
+                            f"updates_per_s_{n}_p{p}={r['updates_per_s']:.2f}"]
+        print(f"total_s={time.perf_counter() - t_start:.1f}")
+        print("\n".join(results))
+        return
     print(f"devices={jax.devices()} cores={os.cpu_count()} jax={jax.__version__}")
     results: list[str] = []
     if not args.skip_train:
