@@ -29,8 +29,13 @@ keep_checkpoints checkpoints and, at the end, policy/ (what evaluate, benchmark 
 
 Top-level keys: preset algo scenario eval_scenario seed num_seeds num_envs total_steps buffer_size
 learning_starts chunk_steps eval_every eval_envs eval_targets eval_steps checkpoint_every
-checkpoint_buffer keep_checkpoints run_dir resume progress; nested groups: env.* learner.* her.* curriculum.* (see
-otd3_jax/learner/config.py for every key with its meaning). An unknown key or a bad value is an
+checkpoint_buffer keep_checkpoints run_dir resume progress; nested groups: env.* learner.* her.* curriculum.*
+distributed.* (see otd3_jax/learner/config.py for every key with its meaning).
+
+Several processes (JAX's distributed runtime; docs/distributed.md): give every process the same
+overrides plus distributed.coordinator=HOST:PORT distributed.num_processes=N distributed.process_id=I
+(or distributed.auto=true under SLURM / Open MPI / Kubernetes); on one machine
+`python -m experiments.launch processes=N -- <overrides>` does it for you. An unknown key or a bad value is an
 error before anything compiles (with the nearest key: "did you mean 'learner.batch_size'?").
 """
 
