@@ -14,8 +14,8 @@ fails, the others are ended and this command exits with its status (1 if it was 
 The run directory is named here (run_dir=, resume=, or the default runs/... of experiments.train)
 so that every process writes into the same one. Several hosts: docs/distributed.md.
 
-Launcher keys (before `--`): processes (>= 1, required), devices (>= 1 per process; default: one on
-CPU, as the machine has it otherwise), port (0 = a free one).
+Launcher keys (before `--`): processes (>= 1, required), devices (per process, default 1), port
+(0 = a free one).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import time
 
 from experiments import command_args
 
-LAUNCHER_KEYS = {"processes": 0, "devices": 0, "port": 0}  # 0: unset (processes is required).
+LAUNCHER_KEYS = {"processes": 0, "devices": 1, "port": 0}  # processes=0: not given (it is required).
 GRACE_S = 10.0  # How long an ended process may take to exit after SIGTERM before SIGKILL.
 
 
@@ -45,6 +45,8 @@ def parse_launcher(args: list[str]) -> dict[str, int]:
         if not v.isdigit():
             raise ValueError(f"launcher argument {a!r}: {k} must be a whole number")
         out[k] = int(v)
+    if out["devices"] < 1:
+        raise ValueError(f"devices={out['devices']} is invalid: must be >= 1 (devices per process)")
     if out["processes"] < 1:
         raise ValueError("processes=N (N >= 1) is required: python -m experiments.launch processes=2 -- <overrides>")
     if not 0 <= out["port"] < 65536:
@@ -73,13 +75,15 @@ def on_gpu() -> bool:
 
 
 def process_env(i: int, devices: int, gpu: bool) -> dict[str, str]:
-    """The environment of process i: the user's, with its devices chosen when `devices` is given."""
+    """The environment of process i: the user's, with its `devices` devices chosen (GPUs i*devices, ...
+    of those visible; on CPU a forced host device count when more than one)."""
     env = dict(os.environ)
-    if not devices:
-        return env
     if gpu:
         visible = [d for d in env.get("CUDA_VISIBLE_DEVICES", "").split(",") if d.strip()]
         mine = visible[i * devices:(i + 1) * devices] if visible else [str(d) for d in range(i * devices, (i + 1) * devices)]
+        if len(mine) < devices:
+            raise ValueError(f"process {i} needs {devices} GPU(s), but CUDA_VISIBLE_DEVICES={env['CUDA_VISIBLE_DEVICES']} "
+                             f"lists {len(visible)}")
         env["CUDA_VISIBLE_DEVICES"] = ",".join(mine)
     else:
         # One device is the CPU's own: no forced count at all (forced counts with gloo: openxla/xla#16430).
@@ -90,20 +94,26 @@ def process_env(i: int, devices: int, gpu: bool) -> dict[str, str]:
 
 def run_dir_of(overrides: list[str], n: int, devices: int) -> tuple[str, list[str]]:
     """(run directory, overrides naming it): the config is parsed and checked here for n processes of
-    `devices` each (0: not known before JAX starts), before any process starts, and a default run
-    directory is named once for all of them. Raises ValueError for a config that cannot run so."""
+    `devices` each, before any process starts (a resume also against the process count that saved
+    its checkpoint), and a default run directory is named once for all of them.
+    Raises ValueError for a config that cannot run so."""
     from experiments import train as train_cli
 
     if any(o.split("=", 1)[0].startswith("distributed.") for o in overrides):
         raise ValueError("distributed.* is set by the launcher; give processes= (and devices=) before `--` instead")
     meet = ["distributed.coordinator=127.0.0.1:1", f"distributed.num_processes={n}"] if n > 1 else []
     cfg = train_cli.parse([*overrides, *meet])
-    if devices:
-        for key, value in (("num_envs", cfg.num_envs), ("learner.batch_size", cfg.learner.batch_size)):
-            if value % (n * devices):
-                raise ValueError(f"{key}={value} must be divisible by the global device count, {n * devices} "
-                                 f"({n} processes x {devices})")
+    for key, value in (("num_envs", cfg.num_envs), ("learner.batch_size", cfg.learner.batch_size)):
+        if value % (n * devices):
+            raise ValueError(f"{key}={value} must be divisible by the global device count, {n * devices} "
+                             f"({n} processes x {devices})")
     if cfg.resume:
+        from otd3_jax.learner.run import latest_checkpoint
+
+        saved = int(latest_checkpoint(cfg.resume).get("processes", 1))  # parse() checked that there is one.
+        if saved != n:
+            raise ValueError(f"resume={cfg.resume!r}: its checkpoint was saved by {saved} process"
+                             f"{'es' * (saved != 1)}, and this run has {n}; give processes={saved}")
         return cfg.resume, overrides
     if cfg.run_dir:
         return cfg.run_dir, overrides
@@ -131,21 +141,20 @@ def _end(procs: list[subprocess.Popen]) -> None:
             p.wait()
 
 
-def launch(n: int, overrides: list[str], devices: int = 0, port: int = 0, log=None) -> int:
+def launch(n: int, overrides: list[str], devices: int = 1, port: int = 0, log=None) -> int:
     """Run `experiments.train` with `overrides` as n processes on 127.0.0.1; returns the exit status.
 
     0 when every process exits 0; otherwise the first failure's status (1 for a signal), the others ended.
     """
     log = log or (lambda s: print(f"launch: {s}", file=sys.stderr, flush=True))
     gpu = on_gpu()
-    if not devices and not gpu:
-        devices = 1  # One CPU device each, whatever XLA_FLAGS forces (the layout this command promises).
     run_dir, overrides = run_dir_of(overrides, n, devices)
     port = port or free_port()
     os.makedirs(run_dir, exist_ok=True)
-    log(f"{n} process{'es' * (n != 1)} on 127.0.0.1:{port} ({'GPU' if gpu else 'CPU, gloo collectives'}"
-        f"{f', {devices} device(s) each' if devices else ''}); run_dir={run_dir}; process 0's output follows"
+    log(f"{n} process{'es' * (n != 1)} on 127.0.0.1:{port} ({'GPU' if gpu else 'CPU, gloo collectives'}, "
+        f"{devices} device{'s' * (devices != 1)} each); run_dir={run_dir}; process 0's output follows"
         + (f", process i's is in {os.path.join(run_dir, 'process-<i>.log')}" if n > 1 else ""))
+    envs = [process_env(i, devices, gpu) for i in range(n)]  # Every error before the first process starts.
     procs, files = [], []
     try:
         for i in range(n):
@@ -155,7 +164,7 @@ def launch(n: int, overrides: list[str], devices: int = 0, port: int = 0, log=No
             if i > 0:
                 out = open(os.path.join(run_dir, f"process-{i}.log"), "w")
                 files.append(out)
-            procs.append(subprocess.Popen(cmd, env=process_env(i, devices, gpu), stdout=out,
+            procs.append(subprocess.Popen(cmd, env=envs[i], stdout=out,
                                           stderr=subprocess.STDOUT if out else None))
         while True:
             codes = [p.poll() for p in procs]

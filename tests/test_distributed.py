@@ -78,7 +78,7 @@ def _assert_bitwise(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
     assert not differ, {k: float(np.nanmax(np.abs(a[k].astype(float) - b[k].astype(float)))) for k in differ}
 
 
-def test_distributed_keys_are_checked_before_jax_starts():
+def test_distributed_keys_are_checked_before_jax_starts(monkeypatch):
     for bad, word in [(["distributed.coordinator=nohost"], "HOST:PORT"),
                       (["distributed.coordinator=h:1", "distributed.num_processes=2", "distributed.process_id=2"],
                        "process_id"),
@@ -94,6 +94,21 @@ def test_distributed_keys_are_checked_before_jax_starts():
         launch.run_dir_of([*learner_train.TINY, "num_envs=18"], 2, 2)
     with pytest.raises(ValueError, match="set by the launcher"):
         launch.run_dir_of([*learner_train.TINY, "distributed.process_id=1"], 2, 1)
+    for bad, word in [([], "processes=N"), (["processes=two"], "whole number"), (["algo=td3"], "before `--`"),
+                      (["processes=2", "devices=0"], "devices=0")]:
+        with pytest.raises(ValueError, match=word):
+            launch.parse_launcher(bad)
+    assert launch.parse_launcher(["processes=3"]) == {"processes": 3, "devices": 1, "port": 0}
+    # One CPU device per process is the CPU's own: any forced count is removed (openxla/xla#16430).
+    env = launch.process_env(1, 1, gpu=False)
+    assert "xla_force_host_platform_device_count" not in env.get("XLA_FLAGS", "")
+    assert "--xla_force_host_platform_device_count=2" in launch.process_env(1, 2, gpu=False)["XLA_FLAGS"]
+    monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
+    assert launch.process_env(1, 2, gpu=True)["CUDA_VISIBLE_DEVICES"] == "2,3"
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,5,6,7")
+    assert launch.process_env(1, 2, gpu=True)["CUDA_VISIBLE_DEVICES"] == "6,7"
+    with pytest.raises(ValueError, match="CUDA_VISIBLE_DEVICES"):
+        launch.process_env(2, 2, gpu=True)
 
 
 def test_two_processes_train_as_one_process_with_two_devices(tmp_path):
