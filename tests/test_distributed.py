@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -212,3 +214,31 @@ def test_two_process_resume_continues_bitwise_and_refuses_another_count(tmp_path
     assert "resuming" in out
     _assert_bitwise(_checkpoint(full), _checkpoint(part))
     assert [json.loads(line)["chunk"] for line in open(os.path.join(part, "metrics.jsonl"))] == [0, 1, 2, 3]
+
+
+def _slurm_job_id() -> str:
+    """A SLURM job id whose coordinator port is free now (jax's SLURM detection: 61440 + id mod 4096)."""
+    for job in random.sample(range(4096), 64):
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", 61440 + job))
+            except OSError:
+                continue
+            return str(job)
+    raise AssertionError("no free port in 61440..65535")
+
+
+@pytest.mark.slow  # Two runs of two processes.
+def test_auto_reads_slurm_variables(tmp_path):
+    """distributed.auto=true: jax.distributed.initialize() finds coordinator, count and index in SLURM's
+    variables (set here by hand, as srun sets them for 2 tasks on one node), and the run is the one
+    the launcher's explicit keys train."""
+    auto, launched = str(tmp_path / "auto"), str(tmp_path / "launched")
+    job = _slurm_job_id()
+    slurm = dict(SLURM_JOB_ID=job, SLURM_STEP_NODELIST="localhost", SLURM_NTASKS="2", SLURM_STEP_NUM_NODES="1")
+    procs = [_start(["experiments.train", *TINY, f"run_dir={auto}", "distributed.auto=true"], **slurm,
+                    SLURM_PROCID=str(i), SLURM_LOCALID=str(i)) for i in range(2)]
+    procs.append(_start(["experiments.launch", "processes=2", "--", *TINY, f"run_dir={launched}"]))
+    outs = [_finish(p) for p in procs]
+    assert "data parallel over 2 devices (2 processes x 1)" in outs[0] and "data parallel" in outs[1]
+    _assert_bitwise(_checkpoint(auto), _checkpoint(launched))
