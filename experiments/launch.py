@@ -169,11 +169,13 @@ def launch(n: int, overrides: list[str], devices: int = 1, port: int = 0, log=No
         while True:
             codes = [p.poll() for p in procs]
             failed = [(i, c) for i, c in enumerate(codes) if c not in (None, 0)]
-            if failed:
-                i, code = failed[0]
-                where = "" if i == 0 else f" (its output: {os.path.join(run_dir, f'process-{i}.log')})"
-                log(f"process {i} {_describe(code)}{where}; ending the others")
+            if failed:  # Several at once (one killed, one ended by the runtime for it): every one named.
+                for i, code in failed:
+                    where = "" if i == 0 else f" (its output: {os.path.join(run_dir, f'process-{i}.log')})"
+                    log(f"process {i} {_describe(code)}{where}")
+                log("ending the others")
                 _end(procs)
+                code = failed[0][1]
                 return code if code > 0 else 1
             if all(c == 0 for c in codes):
                 return 0

@@ -191,7 +191,7 @@ def test_a_killed_process_ends_the_others_within_a_minute(tmp_path):
     finally:
         p.kill()
     assert p.returncode != 0 and time.monotonic() - t0 < 60
-    assert "process 1 was killed by signal 9 (SIGKILL)" in out and "ending the others" in out, out[-3000:]
+    assert "launch: process 1 was killed by signal 9 (SIGKILL)" in out and "ending the others" in out, out[-3000:]
     assert not subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True).stdout  # None left behind.
 
 
