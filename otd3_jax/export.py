@@ -150,7 +150,11 @@ def metadata(cfg: config.TrainConfig, hidden: list[int], source: dict) -> dict:
             "scan_filter": {"sectors": safety.sectors(p), "gate_speed": safety.GATE_SPEED,
                             "tolerance": safety.TOLERANCE, "evade_directions": safety.EVADE_DIRECTIONS,
                             "deadband_sigmas": safety.DEADBAND_SIGMAS, "rate_order": safety.rate_order(p),
-                            "range_noise": [float(v) for v in safety.range_noise_spec(p)]},
+                            "range_noise": [float(v) for v in safety.range_noise_spec(p)],
+                            "motion": p.scan_motion, "segment": {
+                                "jump": safety.SEG_JUMP, "min_beams": safety.SEG_MIN_BEAMS,
+                                "max_radius": safety.SEG_MAX_RADIUS, "max_segments": safety.MAX_SEGMENTS,
+                                "centroid_tol": safety.CENTROID_TOL, "depth": safety.SEG_DEPTH}},
             "ped_radius": p.ped_radius,
             "path_hint": p.path_hint, "path_grid": p.path_grid, "path_lookahead": p.path_lookahead,
             "path_clearance": p.path_clearance, "path_margin": planner.PATH_MARGIN,

@@ -291,6 +291,65 @@ class ScanFilter:
         self.noise_std, self.noise_rel = (float(v) for v in sf.get("range_noise", (0.0, 0.0)))
         self.action = metadata["action"]
         self.angles = 2.0 * np.pi * np.arange(self.n) / self.n
+        # Exports written before segment motion (2026-12-18) predict with range rates only.
+        self.motion_model = sf.get("motion", "rate")
+        self.seg = sf.get("segment", {})
+
+    def _segments(self, ranges, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(segment per beam (N,), MAX_SEGMENTS where none; centroid x, y (K,); candidate (K,)) (`safety.segments`)."""
+        g, k = self.seg, int(self.seg["max_segments"])
+        hit = (ranges < self.rmax) & (ranges >= self.radius)
+
+        def jump(r):
+            return g["jump"] + 3.0 * np.sqrt(2.0) * (self.noise_std + self.noise_rel * r)
+
+        rl, rr, hl, hr = np.roll(ranges, 1), np.roll(ranges, -1), np.roll(hit, 1), np.roll(hit, -1)
+        mid = 0.5 * (rl + rr)
+        bridged = hl & hr & (np.abs(rl - rr) <= jump(mid)) & (~hit | (np.abs(ranges - mid) > jump(mid)))
+        r = np.where(bridged, mid, ranges)
+        member = hit | bridged
+        r_left, m_left = np.roll(r, 1), np.roll(member, 1)
+        start = member & (~m_left | (np.abs(r - r_left) > jump(np.minimum(r, r_left))))
+        starts = np.cumsum(start)
+        seg = np.maximum(np.where(starts == 0, starts[-1], starts) - 1, 0)
+        seg = np.where(member & (seg < k), seg, k)
+        ang = pose[2] + self.angles
+        px, py = pose[0] + r * np.cos(ang), pose[1] + r * np.sin(ang)
+        count = np.bincount(seg, minlength=k + 1)[:k].astype(float)
+        cx = np.bincount(seg, px, minlength=k + 1)[:k] / np.maximum(count, 1.0)
+        cy = np.bincount(seg, py, minlength=k + 1)[:k] / np.maximum(count, 1.0)
+        inside = seg < k
+        far2, occluded = np.zeros(k), np.zeros(k, bool)
+        d2 = np.zeros(self.n)
+        d2[inside] = (px[inside] - cx[seg[inside]]) ** 2 + (py[inside] - cy[seg[inside]]) ** 2
+        np.maximum.at(far2, seg[inside], d2[inside])
+        end = member & np.roll(~member | start, -1)
+        r_right, m_right = np.roll(r, -1), np.roll(member, -1)
+        occ = (start & m_left & (r_left < r)) | (end & m_right & (r_right < r))
+        np.logical_or.at(occluded, seg[inside], occ[inside])
+        ox, oy = cx - pose[0], cy - pose[1]
+        push = g["depth"] / np.maximum(np.sqrt(ox * ox + oy * oy), 1e-3)
+        cx, cy = cx + push * ox, cy + push * oy
+        cand = (count >= g["min_beams"]) & (far2 <= g["max_radius"] ** 2) & ~occluded
+        return seg, cx, cy, cand
+
+    def segment_motion(self, ranges, prev, pose, prev_pose) -> tuple[np.ndarray, np.ndarray]:
+        """(world velocity (N, 2) m/s per current return, associated (N,) bool) (`safety.segment_motion`)."""
+        k = int(self.seg["max_segments"])
+        seg, cx, cy, cand = self._segments(ranges, pose)
+        _, qx, qy, qcand = self._segments(prev, prev_pose)
+        d2 = (cx[:, None] - qx[None, :]) ** 2 + (cy[:, None] - qy[None, :]) ** 2
+        d2 = np.where(cand[:, None] & qcand[None, :], d2, 1e6)
+        back = np.argmin(d2, axis=1)
+        mutual = np.argmin(d2, axis=0)[back] == np.arange(k)
+        gate = self.gate_speed * self.dt + self.tol
+        assoc = mutual & (d2.min(axis=1) <= gate * gate)
+        dx, dy = cx - qx[back], cy - qy[back]
+        rng = np.sqrt((cx - pose[0]) ** 2 + (cy - pose[1]) ** 2)
+        still = self.seg["centroid_tol"] + self.deadband * np.sqrt(2.0) * (self.noise_std + self.noise_rel * rng)
+        moving = assoc & (dx * dx + dy * dy > still * still)
+        vel = np.concatenate([np.where(moving[:, None], np.stack([dx, dy], -1) / self.dt, 0.0), np.zeros((1, 2))])
+        return vel[seg], np.append(assoc, False)[seg]
 
     def _nearest(self, values: np.ndarray, member: np.ndarray) -> np.ndarray:
         """The rate_order smallest (S, k), ascending, of values (S, N) where member (`safety.nearest`)."""
@@ -330,17 +389,21 @@ class ScanFilter:
         for _ in range(1, self.horizon):
             poses.append(integrate(poses[-1], twist, self.dt))
         rate, confirmed = self.motion(ranges, prev, pose, prev_pose)
+        vel = np.zeros((self.n, 2))
+        if self.motion_model != "rate":
+            vel, assoc = self.segment_motion(ranges, prev, pose, prev_pose)
+            rate = np.where(assoc, 0.0, rate) if self.motion_model == "both" else np.zeros_like(rate)
         cos_a, sin_a = np.cos(pose[2] + self.angles), np.sin(pose[2] + self.angles)
 
-        def gap2(qx, qy, rng):
-            wx, wy = pose[0] + rng * cos_a, pose[1] + rng * sin_a
+        def gap2(qx, qy, rng, t=0.0):
+            wx, wy = pose[0] + rng * cos_a + vel[:, 0] * t, pose[1] + rng * sin_a + vel[:, 1] * t
             d2 = (qx[:, None] - wx) ** 2 + (qy[:, None] - wy) ** 2
             return np.min(np.where(confirmed, d2, 1e6), axis=-1)
 
         now = gap2(poses[0][0], poses[0][1], ranges)
         free = np.sqrt(now) >= self.need
         if self.fallback == "evade":
-            rows = np.stack([gap2(q[0], q[1], ranges + rate * (k + 1) * self.dt)
+            rows = np.stack([gap2(q[0], q[1], ranges + rate * (k + 1) * self.dt, (k + 1) * self.dt)
                              for k, q in enumerate(poses)])
             rows[0] = np.minimum(rows[0], now)
         else:

@@ -31,6 +31,8 @@ The scan source (choices written down in docs/method.md, D6):
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -53,6 +55,20 @@ DEADBAND_SIGMAS = 2.0
 # realistic sensors put two spurious short returns into one of a scan's 40 nine-beam sectors in ~14 %
 # of scans (1 % per beam), three in ~0.3 %.
 RATE_ORDER = 3
+# Segments (`scan_motion` "segments" | "both", `segment_motion`): consecutive returns further apart in
+# range than SEG_JUMP m (+ 3 sigma of the difference of two noisy readings) start a new segment;
+# 0.1 m breaks a wall only where it is seen at more than ~70 degrees off its normal at 3 m.
+SEG_JUMP = 0.1
+SEG_MIN_BEAMS = 3  # Fewer beams (a spurious return, a post) give no velocity: a walker at 3.5 m covers 8.
+SEG_MAX_RADIUS = 0.4  # m, farthest point from the centroid: a walker's visible arc is <= 0.25 m; walls are longer.
+MAX_SEGMENTS = 48  # Segments kept per scan (fixed size); later ones in beam order stand still.
+# A centroid displacement smaller than this (m) + the range-noise deadband is no motion: the visible
+# arc of a disc shifts its centroid by a few cm as the beams that hit it change.
+CENTROID_TOL = 0.04
+# The centroid of a disc's visible arc lies in front of its centre (2R/pi = 0.16 m for a 0.25 m walker
+# seen whole): pushed this far away from the sensor, a walker passing sideways at 1 m is read at 0.56
+# m/s of its 0.6 (0.47 from the arc's centroid itself, which sweeps a smaller circle).
+SEG_DEPTH = 0.15
 
 
 def candidate_twists(body: jax.Array, wheels: jax.Array, params: EnvParams) -> list[tuple[jax.Array, jax.Array]]:
@@ -183,6 +199,81 @@ def scan_motion(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, prev
     return jnp.repeat(rate, per_beam), confirmed
 
 
+def segments(ranges: jax.Array, pose: jax.Array, params: EnvParams
+             ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """A scan (num_beams,) at odometry pose (3,) cut into segments: (segment of each beam (num_beams,)
+    int32, MAX_SEGMENTS where none; centroid x, y (K,) world frame; candidate (K,) bool).
+
+    Consecutive returns within SEG_JUMP (+ noise) of each other in range are one segment (the ring of
+    beams wraps). A single beam whose two neighbours agree with each other but not with it (a dropped
+    beam, a spurious short return) is bridged: it takes their mean and breaks nothing. A segment is a
+    candidate for motion when it has SEG_MIN_BEAMS beams or more, lies within SEG_MAX_RADIUS of its
+    centroid and is in the foreground: neither end borders a nearer return (a wall piece cut out by an
+    occluding walker or seen at grazing incidence borders one; a walker in front of a wall does not).
+    """
+    n, rmax, k = params.num_beams, params.max_range, MAX_SEGMENTS
+    hit = (ranges < rmax) & (ranges >= params.robot_radius)
+
+    def jump(r):
+        return SEG_JUMP + 3.0 * np.sqrt(2.0) * range_noise(r, params)
+
+    rl, rr, hl, hr = jnp.roll(ranges, 1), jnp.roll(ranges, -1), jnp.roll(hit, 1), jnp.roll(hit, -1)
+    mid = 0.5 * (rl + rr)
+    bridged = hl & hr & (jnp.abs(rl - rr) <= jump(mid)) & (~hit | (jnp.abs(ranges - mid) > jump(mid)))
+    r = jnp.where(bridged, mid, ranges)
+    member = hit | bridged
+    r_left, m_left = jnp.roll(r, 1), jnp.roll(member, 1)
+    start = member & (~m_left | (jnp.abs(r - r_left) > jump(jnp.minimum(r, r_left))))
+    starts = jnp.cumsum(start.astype(jnp.int32))
+    # Beams before the first start continue the last segment (the ring wraps); no start: one segment.
+    seg = jnp.maximum(jnp.where(starts == 0, starts[-1], starts) - 1, 0)
+    seg = jnp.where(member & (seg < k), seg, k)
+    ang = pose[2] + jnp.asarray(lidar.beam_angles(n), jnp.float32)
+    px, py = pose[0] + r * jnp.cos(ang), pose[1] + r * jnp.sin(ang)
+    total = functools.partial(jax.ops.segment_sum, segment_ids=seg, num_segments=k + 1)
+    count = total(jnp.ones(n, jnp.float32))[:k]
+    cx, cy = total(px)[:k] / jnp.maximum(count, 1.0), total(py)[:k] / jnp.maximum(count, 1.0)
+    far2 = jax.ops.segment_max((px - cx.at[seg].get(mode="fill", fill_value=0.0)) ** 2
+                               + (py - cy.at[seg].get(mode="fill", fill_value=0.0)) ** 2, seg, num_segments=k + 1)[:k]
+    end = member & jnp.roll(~member | start, -1)
+    r_right, m_right = jnp.roll(r, -1), jnp.roll(member, -1)
+    occluded = (start & m_left & (r_left < r)) | (end & m_right & (r_right < r))
+    occluded = jax.ops.segment_max(occluded.astype(jnp.int32), seg, num_segments=k + 1)[:k] > 0
+    ox, oy = cx - pose[0], cy - pose[1]
+    push = SEG_DEPTH / jnp.maximum(jnp.sqrt(ox * ox + oy * oy), 1e-3)
+    cx, cy = cx + push * ox, cy + push * oy  # The object's centre, behind its visible arc.
+    candidate = (count >= SEG_MIN_BEAMS) & (far2 <= SEG_MAX_RADIUS ** 2) & ~occluded
+    return seg, cx, cy, candidate
+
+
+def segment_motion(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, prev_pose: jax.Array,
+                   params: EnvParams) -> tuple[jax.Array, jax.Array]:
+    """(world velocity (num_beams, 2) m/s of each current return, associated (num_beams,) bool): the
+    velocity of the segment each return belongs to, from the two scans and their odometry poses.
+
+    Candidate segments (`segments`) of the current and the previous scan are associated when each is
+    the other's nearest in the world frame, within the gate (GATE_SPEED * dt + TOLERANCE); the
+    velocity is the centroids' displacement / dt, zero when the displacement is within CENTROID_TOL +
+    the range-noise deadband (DEADBAND_SIGMAS). Every other return (walls, unassociated segments,
+    segments beyond MAX_SEGMENTS) stands still and is not associated."""
+    seg, cx, cy, cand = segments(ranges, pose, params)
+    _, qx, qy, qcand = segments(prev_ranges, prev_pose, params)
+    d2 = (cx[:, None] - qx[None, :]) ** 2 + (cy[:, None] - qy[None, :]) ** 2
+    d2 = jnp.where(cand[:, None] & qcand[None, :], d2, FAR)
+    back = jnp.argmin(d2, axis=1)  # (K,) nearest previous segment of each current one
+    mutual = jnp.argmin(d2, axis=0)[back] == jnp.arange(MAX_SEGMENTS)
+    gate = GATE_SPEED * params.dt + TOLERANCE
+    dist2 = jnp.min(d2, axis=1)
+    assoc = mutual & (dist2 <= gate * gate)
+    dx, dy = cx - qx[back], cy - qy[back]
+    rng = jnp.sqrt((cx - pose[0]) ** 2 + (cy - pose[1]) ** 2)
+    still = CENTROID_TOL + DEADBAND_SIGMAS * np.sqrt(2.0) * range_noise(rng, params)
+    moving = assoc & (dx * dx + dy * dy > still * still)
+    vel = jnp.where(moving[:, None], jnp.stack([dx, dy], -1) / params.dt, 0.0)  # (K, 2)
+    per_beam = vel.at[seg].get(mode="fill", fill_value=0.0)
+    return per_beam, assoc.at[seg].get(mode="fill", fill_value=False)
+
+
 def scan_clearance(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, prev_pose: jax.Array,
                    bodies: jax.Array, params: EnvParams) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(free, steps clear, clearance), each (C,), for candidate twists bodies (C, 3), from the scans alone.
@@ -203,11 +294,18 @@ def scan_clearance(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, p
     need = p.robot_radius + p.safety_margin
     first, px, py = predicted_poses(pose, bodies, p)
     rate, confirmed = scan_motion(ranges, prev_ranges, pose, prev_pose, p)
+    if p.scan_motion != "rate":
+        vel, assoc = segment_motion(ranges, prev_ranges, pose, prev_pose, p)
+        # "both": an associated segment's velocity replaces its returns' range rate; "segments": no rate.
+        rate = jnp.where(assoc, 0.0, rate) if p.scan_motion == "both" else jnp.zeros_like(rate)
     ang = pose[2] + jnp.asarray(lidar.beam_angles(p.num_beams), jnp.float32)
     cos_a, sin_a = jnp.cos(ang), jnp.sin(ang)
 
-    def gap2(qx, qy, rng):  # Smallest squared distance from points (...) to the returns at ranges rng (num_beams,).
+    def gap2(qx, qy, rng, t=None):  # Smallest squared distance from points (...) to the returns at ranges
+        # rng (num_beams,), moved t seconds at their segment's velocity when given.
         wx, wy = pose[0] + rng * cos_a, pose[1] + rng * sin_a
+        if t is not None:
+            wx, wy = wx + vel[:, 0] * t, wy + vel[:, 1] * t
         d2 = (qx[..., None] - wx) ** 2 + (qy[..., None] - wy) ** 2
         return jnp.min(jnp.where(confirmed, d2, FAR), axis=-1)
 
@@ -218,7 +316,10 @@ def scan_clearance(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, p
         # Along the beam's line: a return predicted past the sensor goes on to the other side (a walker
         # keeps walking), rather than stopping at the robot's start, where every candidate would tie.
         rng = ranges[None, :] + rate[None, :] * ahead  # (H, num_beams)
-        rows = jax.vmap(gap2)(px, py, rng)  # (H, C)
+        if p.scan_motion == "rate":
+            rows = jax.vmap(gap2)(px, py, rng)  # (H, C)
+        else:
+            rows = jax.vmap(gap2)(px, py, rng, ahead[:, 0])
         rows = rows.at[0].min(now)
     else:
         rows = now[None]

@@ -20,6 +20,8 @@ PED_MODELS = ("random_walk", "social_force")
 PED_MODEL_CHOICES = (*PED_MODELS, "mixed")
 SAFETY_FALLBACKS = ("stop", "evade")
 SAFETY_SOURCES = ("oracle", "scan")  # D13: the filter reads the simulator's truth, or the robot's scans.
+# How the scan filter predicts motion (docs/method.md D6): per-sector range rates, associated segments, or both.
+SCAN_MOTIONS = ("rate", "segments", "both")
 SENSOR_MODELS = ("ideal", "realistic")  # D14, `otd3_jax.env.sensors`.
 
 
@@ -68,6 +70,11 @@ class EnvParams:
     # pedestrians' true positions and velocities) or "scan" (the robot's current and previous lidar
     # scans, its twist and odometry only; `otd3_jax.env.safety`).
     safety_source: str = "oracle"
+    # scan only: how moving returns are predicted (`otd3_jax.env.safety`): "rate" (per-sector range
+    # rates along the beams), "segments" (small foreground segments associated between the two scans
+    # by nearest world-frame centroid, moved at their centroid's velocity), or "both" (a segment's
+    # velocity where it is associated, the range rate elsewhere).
+    scan_motion: str = "rate"
     # Sensors (D14, `otd3_jax.env.sensors`): "ideal" (noise-free, every beam returns, an action acts
     # at once) or "realistic" (range noise, dropped beams, spurious short returns, odometry velocity
     # noise, the action executed one step late).
@@ -143,6 +150,8 @@ class EnvParams:
             raise ValueError(f"EnvParams.safety_fallback={self.safety_fallback!r}: must be one of {SAFETY_FALLBACKS}")
         if self.safety_source not in SAFETY_SOURCES:
             raise ValueError(f"EnvParams.safety_source={self.safety_source!r}: must be one of {SAFETY_SOURCES}")
+        if self.scan_motion not in SCAN_MOTIONS:
+            raise ValueError(f"EnvParams.scan_motion={self.scan_motion!r}: must be one of {SCAN_MOTIONS}")
         if self.sensors not in SENSOR_MODELS:
             raise ValueError(f"EnvParams.sensors={self.sensors!r}: must be one of {SENSOR_MODELS}")
         if self.sensor_randomize and self.sensors != "realistic":

@@ -46,6 +46,7 @@ class EnvConfig:
     # What the filter reads (D13): oracle (privileged: the simulator's geometry and pedestrians) |
     # scan (the robot's current and previous lidar scans, own twist and odometry; `env.safety`).
     safety_source: str = "oracle"
+    scan_motion: str = "rate"  # scan: rate | segments | both (how moving returns are predicted; `env.safety`).
     sensors: str = "ideal"  # D14 ideal | realistic (noise, dropped and spurious beams, latency; `env.sensors`).
     sensor_randomize: bool = False  # realistic: noise levels drawn in [0, 2 x nominal] at every respawn.
     # Not in the paper: observe and follow the direction of a free path to the goal (a geodesic field
@@ -275,9 +276,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("eval_steps", cfg.eval_steps >= 0, ">= 0", cfg.eval_steps)
     _check("checkpoint_every", cfg.checkpoint_every >= 0, ">= 0", cfg.checkpoint_every)
     _check("keep_checkpoints", cfg.keep_checkpoints >= 0, ">= 0 (0 keeps all)", cfg.keep_checkpoints)
-    from otd3_jax.env.types import SAFETY_SOURCES, SENSOR_MODELS
+    from otd3_jax.env.types import SAFETY_SOURCES, SCAN_MOTIONS, SENSOR_MODELS
 
     _check("env.safety_source", cfg.env.safety_source in SAFETY_SOURCES, f"one of {SAFETY_SOURCES}", cfg.env.safety_source)
+    _check("env.scan_motion", cfg.env.scan_motion in SCAN_MOTIONS, f"one of {SCAN_MOTIONS}", cfg.env.scan_motion)
     _check("env.sensors", cfg.env.sensors in SENSOR_MODELS, f"one of {SENSOR_MODELS}", cfg.env.sensors)
     _check("env.sensor_randomize", not cfg.env.sensor_randomize or cfg.env.sensors == "realistic",
            f"false unless env.sensors='realistic' (got sensors={cfg.env.sensors!r})", cfg.env.sensor_randomize)
