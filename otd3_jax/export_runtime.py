@@ -324,8 +324,8 @@ class ScanFilter:
         d2[inside] = (px[inside] - cx[seg[inside]]) ** 2 + (py[inside] - cy[seg[inside]]) ** 2
         np.maximum.at(far2, seg[inside], d2[inside])
         end = member & np.roll(~member | start, -1)
-        r_right, m_right = np.roll(r, -1), np.roll(member, -1)
-        occ = (start & m_left & (r_left < r)) | (end & m_right & (r_right < r))
+        r_occ = np.where(member, r, np.where(ranges < self.rmax, ranges, 1e6))
+        occ = (start & (np.roll(r_occ, 1) < r)) | (end & (np.roll(r_occ, -1) < r))
         np.logical_or.at(occluded, seg[inside], occ[inside])
         ox, oy = cx - pose[0], cy - pose[1]
         push = g["depth"] / np.maximum(np.sqrt(ox * ox + oy * oy), 1e-3)

@@ -8,6 +8,7 @@ step stays `vmap(step)` bit for bit with the scan filter and realistic sensors o
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 
 import jax
@@ -66,10 +67,11 @@ def test_scan_filter_takes_only_scans_twist_and_odometry():
         "ranges", "prev_ranges", "pose", "prev_pose", "body", "wheels", "params"]
 
 
-def test_moving_pedestrians_without_changing_the_scans_changes_no_decision(scan_start):
+@pytest.mark.parametrize("motion", ["rate", "segments"])
+def test_moving_pedestrians_without_changing_the_scans_changes_no_decision(scan_start, motion):
     """The scan filter's decisions on 8 states x 6 twists are bitwise the same when every pedestrian is
     moved (or removed) and the scans are kept; the oracle's change (so the check can fail)."""
-    env_scan = make("train-crowded", **SCAN)
+    env_scan = make("train-crowded", **SCAN, scan_motion=motion)
     env_oracle = make("train-crowded", **{**SCAN, "safety_source": "oracle"})
     filt = {n: jax.jit(jax.vmap(lambda es, b, e=e: e._filter(es, b, wheels_of(b, e.params)), in_axes=(None, 0)))
             for n, e in (("scan", env_scan), ("oracle", env_oracle))}
@@ -215,8 +217,9 @@ def test_pedestrian_walking_at_the_robot_is_evaded_with_realistic_sensors():
     assert np.all(world[:, 0] < -0.1)  # Away from it (it comes from +x), straight or aslant.
 
 
-def test_scan_filter_under_jit_vmap(scan_env, scan_start):
-    p = scan_env.params
+@pytest.mark.parametrize("motion", ["rate", "both"])
+def test_scan_filter_under_jit_vmap(scan_env, scan_start, motion):
+    p = dataclasses.replace(scan_env.params, scan_motion=motion)
     es = scan_start.pipeline_state
     bodies = jnp.asarray(np.random.default_rng(1).uniform(-0.5, 0.5, (8, 3)), jnp.float32)
     wheels = jax.vmap(lambda b: wheels_of(b, p))(bodies)
@@ -226,6 +229,97 @@ def test_scan_filter_under_jit_vmap(scan_env, scan_start):
         one = fn(es.lidar[i], es.scan_prev[i], es.pose[i], es.pose_prev[i], bodies[i], wheels[i])
         for x, y in zip(one, batched):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y[i]), atol=1e-6)
+
+
+# ------------------------------------------------------------------ segment motion (scan_motion segments | both)
+def scan_of_discs(p: EnvParams, pose: jax.Array, discs) -> jax.Array:
+    """The ideal scan (num_beams,) from pose (3,) of the bare arena with discs [(x, y, radius), ...]."""
+    return lidar.scan(bare_scene(p, circles=discs), pose[:2], pose[2], p.num_beams, p.max_range)
+
+
+def test_pedestrian_crossing_in_front_is_predicted_and_avoided():
+    """A walker crossing 0.6 m ahead of a robot driving at 0.5 m/s, at 0.8 m/s across its path (a bearing
+    of 56 degrees, mostly tangential): it would touch the robot within the 1 s horizon. The range rate
+    lets the twist pass; segment motion reads the walker's velocity to 0.1 m/s, overrides, and the twist
+    it executes keeps clear of where the walker really goes, as does standing still."""
+    pose = jnp.array([4.0, 4.0, 0.0])
+    body = jnp.array([0.5, 0.0, 0.0])
+    now, vel = np.array([4.6, 4.9]), np.array([0.0, -0.8])
+    params = {m: make("eval-2", **SCAN, scan_motion=m).params for m in ("rate", "segments", "both")}
+    p = params["rate"]
+    r, rp = scan_of_discs(p, pose, [(*now, 0.25)]), scan_of_discs(p, pose, [(*(now - vel * p.dt), 0.25)])
+    v, assoc = safety.segment_motion(r, rp, pose, pose, params["segments"])
+    on = np.asarray(assoc)
+    assert on.sum() >= 8  # The walker's returns, and nothing else (the walls are beyond the lidar's range).
+    np.testing.assert_allclose(np.asarray(v)[on], np.broadcast_to(vel, (on.sum(), 2)), atol=0.1)
+    t = np.arange(1, p.safety_horizon + 1) * p.dt
+
+    def rim_gap(twist_world):  # Smallest distance over the horizon between the robot and the walker's rim.
+        return min(np.hypot(*(pose[:2] + twist_world * k - (now + vel * k))) for k in t) - p.ped_radius - p.robot_radius
+
+    assert rim_gap(np.array([0.5, 0.0])) < 0.0  # Driving on, it is hit.
+    for m, q in params.items():
+        b, _, over, _ = safety.scan_filter(r, rp, pose, pose, body, wheels_of(body, q), q)
+        if m == "rate":
+            assert not bool(over)  # Its closing rate along the beams is too small to see it coming.
+            continue
+        assert bool(over), m
+        assert rim_gap(np.asarray(kinematics.body_to_world(b, pose[2]))[:2]) > 0.0, (m, b)
+        _, _, still, _ = safety.scan_filter(r, r, pose, pose, body, wheels_of(body, q), q)
+        assert not bool(still)  # Standing there, it is no danger to the twist: the override is the motion's.
+
+
+@pytest.mark.parametrize("sensors_", ["ideal", "realistic"])
+def test_static_walls_and_a_post_are_not_read_as_moving(sensors_):
+    """A robot driving and turning past the arena's corner and a 0.2 m post, 20 pairs of scans taken
+    0.125 m and 0.1 rad apart (realistic: each reading noisy, with dropped and spurious beams): no return
+    gets a velocity, although the walls' returns slide along them and the post is a small segment."""
+    p = make("eval-2", **SCAN, sensors=sensors_, scan_motion="segments").params
+    rng = np.random.default_rng(0)
+    moved, candidates = 0, 0
+    for i in range(20):
+        q0 = jnp.asarray([rng.uniform(0.8, 1.6), rng.uniform(0.8, 1.6), rng.uniform(-np.pi, np.pi)], jnp.float32)
+        q1 = q0 + jnp.asarray([0.125 * np.cos(q0[2]), 0.125 * np.sin(q0[2]), 0.1], jnp.float32)
+        r0, r1 = scan_of_discs(p, q0, [(2.4, 2.2, 0.1)]), scan_of_discs(p, q1, [(2.4, 2.2, 0.1)])
+        if sensors_ == "realistic":
+            r0, r1 = realistic_readings(r0, p, 1, 2 * i)[0], realistic_readings(r1, p, 1, 2 * i + 1)[0]
+        v, _ = safety.segment_motion(r1, r0, q1, q0, p)
+        moved += int(jnp.any(v != 0.0))
+        candidates += int(jnp.sum(safety.segments(r1, q1, p)[3]))
+    assert moved == 0
+    assert candidates >= 20  # The post is a candidate (it could have moved), so the check can fail.
+
+
+def test_spurious_returns_create_no_moving_segment():
+    """A standing robot 0.9 m from a standing walker, 200 pairs of realistic readings (spurious short
+    returns, dropped beams, noise): no return gets a velocity and nothing is overridden; the same
+    readings with the walker 0.15 m nearer in the current scan (0.6 m/s) do move it."""
+    p = make("eval-2", sensors="realistic", **SCAN, scan_motion="segments").params
+    q = jnp.array([4.0, 4.0, 0.0])
+    r = scan_of_discs(p, q, [(5.15, 4.0, 0.25)])
+    now, prev = realistic_readings(r, p, 200, 0), realistic_readings(r, p, 200, 100_000)
+    vel = jax.jit(jax.vmap(lambda a, b: safety.segment_motion(a, b, q, q, p)[0]))
+    assert int(jnp.sum(jnp.any(vel(now, prev) != 0.0, axis=(1, 2)))) == 0
+    zero = jnp.zeros(3)
+    over = jax.jit(jax.vmap(lambda a, b: safety.scan_filter(a, b, q, q, zero, zero, p)[2]))(now, prev)
+    assert int(over.sum()) == 0
+    nearer = realistic_readings(scan_of_discs(p, q, [(5.0, 4.0, 0.25)]), p, 200, 0)
+    vx = jnp.min(vel(nearer, prev)[..., 0], axis=1)
+    assert float(jnp.mean((vx < -0.3) & (vx > -0.9))) >= 0.9
+
+
+def test_segments_wrap_around_the_ring_and_keep_fixed_shapes():
+    """A walker straight ahead is hit by the last and the first beams: one segment, not two, its centre
+    found; the arrays have MAX_SEGMENTS rows whatever the scan."""
+    p = make("eval-2", **SCAN, scan_motion="segments").params
+    q = jnp.array([4.0, 4.0, 0.0])
+    seg, cx, cy, cand = safety.segments(scan_of_discs(p, q, [(5.0, 4.0, 0.25)]), q, p)
+    hits = np.asarray(seg) < safety.MAX_SEGMENTS
+    assert hits[0] and hits[-1] and len(set(np.asarray(seg)[hits])) == 1
+    assert cx.shape == cy.shape == cand.shape == (safety.MAX_SEGMENTS,) and int(cand.sum()) == 1
+    # The centre from the visible arc pushed SEG_DEPTH back: within 0.1 m (the arc seen from 0.75 m is
+    # less than a half circle, so its centroid lies nearer the rim than 2R/pi).
+    np.testing.assert_allclose([float(cx[seg[0]]), float(cy[seg[0]])], [5.0, 4.0], atol=0.1)
 
 
 # ------------------------------------------------------------------ behaviour, in the env

@@ -236,8 +236,10 @@ def segments(ranges: jax.Array, pose: jax.Array, params: EnvParams
     far2 = jax.ops.segment_max((px - cx.at[seg].get(mode="fill", fill_value=0.0)) ** 2
                                + (py - cy.at[seg].get(mode="fill", fill_value=0.0)) ** 2, seg, num_segments=k + 1)[:k]
     end = member & jnp.roll(~member | start, -1)
-    r_right, m_right = jnp.roll(r, -1), jnp.roll(member, -1)
-    occluded = (start & m_left & (r_left < r)) | (end & m_right & (r_right < r))
+    # A neighbour occludes when it is nearer: a member, or a return dropped as a self-hit (a spurious
+    # one inside the robot's radius still hides what is behind it); a beam without a return never does.
+    r_occ = jnp.where(member, r, jnp.where(ranges < rmax, ranges, FAR))
+    occluded = (start & (jnp.roll(r_occ, 1) < r)) | (end & (jnp.roll(r_occ, -1) < r))
     occluded = jax.ops.segment_max(occluded.astype(jnp.int32), seg, num_segments=k + 1)[:k] > 0
     ox, oy = cx - pose[0], cy - pose[1]
     push = SEG_DEPTH / jnp.maximum(jnp.sqrt(ox * ox + oy * oy), 1e-3)
