@@ -74,7 +74,7 @@ class EnvParams:
     # rates along the beams), "segments" (small foreground segments associated between the two scans
     # by nearest world-frame centroid, moved at their centroid's velocity), or "both" (a segment's
     # velocity where it is associated, the range rate elsewhere).
-    scan_motion: str = "rate"
+    scan_motion: str = "both"
     # Sensors (D14, `otd3_jax.env.sensors`): "ideal" (noise-free, every beam returns, an action acts
     # at once) or "realistic" (range noise, dropped beams, spurious short returns, odometry velocity
     # noise, the action executed one step late).

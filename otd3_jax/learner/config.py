@@ -46,7 +46,7 @@ class EnvConfig:
     # What the filter reads (D13): oracle (privileged: the simulator's geometry and pedestrians) |
     # scan (the robot's current and previous lidar scans, own twist and odometry; `env.safety`).
     safety_source: str = "oracle"
-    scan_motion: str = "rate"  # scan: rate | segments | both (how moving returns are predicted; `env.safety`).
+    scan_motion: str = "both"  # scan: rate | segments | both (how moving returns are predicted; `env.safety`).
     sensors: str = "ideal"  # D14 ideal | realistic (noise, dropped and spurious beams, latency; `env.sensors`).
     sensor_randomize: bool = False  # realistic: noise levels drawn in [0, 2 x nominal] at every respawn.
     # Not in the paper: observe and follow the direction of a free path to the goal (a geodesic field
