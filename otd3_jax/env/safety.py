@@ -24,6 +24,11 @@ The scan source (choices written down in docs/method.md, D6):
   within DEADBAND_SIGMAS of the lidar's specified range noise is noise, one where either scan has no
   return is unknown: each gives rate 0. Returns are predicted to close in along their beam at their
   sector's closing speed (rates > 0 count as 0: a receding return is treated as standing still).
+- Segment motion (`EnvParams.scan_motion` "both", the default since 2026-12-18, or "segments";
+  `segments`, `segment_motion`): small foreground segments of each scan are associated with the
+  previous scan's by mutually nearest world-frame centre within the gate, and their returns are
+  predicted at the centres' velocity, which the range rate cannot see when it is tangential; with
+  "both" the unassociated returns keep their range rate. Walls and unassociated segments stand still.
 - A return much shorter than anything its sector held in the previous scan (by more than the same
   gate) is unconfirmed and ignored for that step: a spurious short return does not repeat, a real
   object is confirmed one scan later.
