@@ -75,6 +75,11 @@ def default_out_dir(cfg: BenchmarkConfig) -> str:
 LABELS = {"trained": "", "hint": " (planner alone)", "dwa": " (DWA)"}
 
 
+def row_label(run_dir: str, policy: str, filter_on: bool) -> str:
+    """A benchmark's name in titles and comparisons: the policy folder, the scripted policy, the filter."""
+    return os.path.basename(os.path.normpath(run_dir)) + LABELS[policy] + ("" if filter_on else ", filter off")
+
+
 def run(cfg: BenchmarkConfig, log=print) -> dict:
     """Evaluate and write the tables; returns {scenario: {metric: (mean, half-width)}}."""
     from experiments.evaluate import evaluate_split
@@ -88,8 +93,7 @@ def run(cfg: BenchmarkConfig, log=print) -> dict:
                          scripted="" if cfg.policy == "trained" else cfg.policy, list_targets=cfg.list_targets)
     tcfg, dt, clusters = res["_config"], res["_env"].params.dt, res["_clusters"]
     rows = {name: summarize(res[name], dt, clusters[name]) for name in split.scenarios}
-    name = os.path.basename(os.path.normpath(cfg.run_dir)) + LABELS[cfg.policy] + (
-        "" if cfg.filter else ", filter off")
+    name = row_label(cfg.run_dir, cfg.policy, cfg.filter)
     seeds = tcfg.num_seeds if cfg.policy == "trained" else 1
     units = (f"{seeds} training seeds x episodes" if seeds > 1 else
              "episodes (one training seed)" if cfg.policy == "trained" else "episodes (a script: no training seed)")

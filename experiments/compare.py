@@ -69,10 +69,10 @@ def parse(argv: list[str]) -> CompareConfig:
     return cfg
 
 
-def _label(summary: dict, path: str) -> str:
-    return os.path.basename(os.path.normpath(summary.get("run_dir", path))) + {
-        "hint": " (planner alone)", "dwa": " (DWA)"}.get(summary.get("policy"), "") + (
-        ", filter off" if summary.get("filter") == "off" else "")
+def _label(summary: dict) -> str:
+    from experiments.benchmark import row_label
+
+    return row_label(summary["run_dir"], summary["policy"], summary["filter"] != "off")
 
 
 def compare(cfg: CompareConfig, log=print) -> list[dict]:
@@ -98,7 +98,7 @@ def compare(cfg: CompareConfig, log=print) -> list[dict]:
             d = paired_difference(ra[name], rb[name], dt, metric, ca[name], same_seeds=same_seeds)
             rows.append(dict(scenario=name, metric=metric, a=d.a, b=d.b, diff=d.diff, lo=d.diff - d.half,
                              hi=d.diff + d.half, p=d.p, df=d.df))
-    la, lb = _label(sa, cfg.a), _label(sb, cfg.b)
+    la, lb = _label(sa), _label(sb)
     out_dir = cfg.out_dir or os.path.join("eval", "compare", f"{_folder(cfg.a)}--{_folder(cfg.b)}")
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, "compare.csv"), "w", newline="") as f:

@@ -322,7 +322,7 @@ def t_quantile(df: float, level: float = 0.95) -> float:
     """Two-sided Student-t quantile (inf df: the normal's)."""
     from scipy.stats import t
 
-    return float(t.ppf(0.5 + level / 2.0, df)) if math.isfinite(df) else float(t.ppf(0.5 + level / 2.0, 1e9))
+    return float(t.ppf(0.5 + level / 2.0, df))
 
 
 def t_interval(values: np.ndarray) -> tuple[float, float]:
@@ -532,7 +532,7 @@ def paired_difference(a: Attempts, b: Attempts, dt: float, metric: str = "succes
     else:
         from scipy.stats import t
 
-        p = float(2.0 * t.sf(abs(d) / se, df if math.isfinite(df) else 1e9))
+        p = float(2.0 * t.sf(abs(d) / se, df))
     return Difference(ra, rb, d, half, p, df)
 
 

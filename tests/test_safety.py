@@ -93,6 +93,13 @@ def test_moving_pedestrians_without_changing_the_scans_changes_no_decision(scan_
 
 
 # ------------------------------------------------------------------ behaviour, on the filter itself
+def _scan_with_ped(p, scene, pose, x):
+    """The ideal scan from `pose` (3,) in `scene` with one pedestrian standing at (x, 4.0)."""
+    peds = make("eval-2").reset(jax.random.PRNGKey(0)).pipeline_state.peds
+    peds = peds.replace(pos=jnp.zeros_like(peds.pos).at[0].set([x, 4.0]), mask=jnp.arange(peds.mask.shape[0]) < 1)
+    return lidar.scan(scene, pose[:2], pose[2], p.num_beams, p.max_range, peds, p.ped_radius)
+
+
 def test_scan_filter_evades_a_pedestrian_seen_walking_in_two_scans():
     """A pedestrian 1 m (rim) off is let be while it stands, and evaded, away from it, once two scans show it
     walking at the robot at 0.6 m/s and 0.5 m off (it would reach the margin within the 4-action horizon)."""
@@ -101,9 +108,7 @@ def test_scan_filter_evades_a_pedestrian_seen_walking_in_two_scans():
     pose = jnp.array([4.0, 4.0, 0.3])
 
     def scan_with_ped(x):
-        peds = make("eval-2").reset(jax.random.PRNGKey(0)).pipeline_state.peds
-        peds = peds.replace(pos=jnp.zeros_like(peds.pos).at[0].set([x, 4.0]), mask=jnp.arange(peds.mask.shape[0]) < 1)
-        return lidar.scan(scene, pose[:2], pose[2], p.num_beams, p.max_range, peds, p.ped_radius)
+        return _scan_with_ped(p, scene, pose, x)
 
     f = jax.jit(lambda r, rp, b: safety.scan_filter(r, rp, pose, pose, b, wheels_of(b, p), p))
     zero = jnp.zeros(3)
@@ -202,9 +207,7 @@ def test_pedestrian_walking_at_the_robot_is_evaded_with_realistic_sensors():
     pose = jnp.array([4.0, 4.0, 0.3])
 
     def scan_with_ped(x):
-        peds = make("eval-2").reset(jax.random.PRNGKey(0)).pipeline_state.peds
-        peds = peds.replace(pos=jnp.zeros_like(peds.pos).at[0].set([x, 4.0]), mask=jnp.arange(peds.mask.shape[0]) < 1)
-        return lidar.scan(scene, pose[:2], pose[2], p.num_beams, p.max_range, peds, p.ped_radius)
+        return _scan_with_ped(p, scene, pose, x)
 
     zero = jnp.zeros(3)
     f = jax.jit(jax.vmap(lambda r, rp: safety.scan_filter(r, rp, pose, pose, zero, zero, p)))
