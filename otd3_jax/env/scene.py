@@ -118,12 +118,13 @@ def materialize(fn, probe: jax.Array):
                               (~never, init))[1]
 
 
-# The queries below loop over objects in Python (unrolled at trace time) instead of broadcasting
-# (points, objects, 2) arrays: each object contributes a few elementwise ops on arrays shaped like
-# the query points, which XLA fuses into one vectorised loop. Broadcasting with a minor axis of 2 or
-# 4 was measured ~40x slower on CPU. A single point is the exception (`_min_over_objects`): there the
-# objects go along one vector axis, component arrays apart, so an env step is not a few thousand
-# scalar operations per query (docs/performance.md).
+# The static queries below put the objects along one vector axis (points (..., 1) against objects
+# (n,)) with component arrays apart, then take the min over that axis: an env step calls them ~75
+# times, and unrolling the objects in Python (each object a few elementwise ops on arrays shaped like
+# the points) made them 55 % of its program; vectorised, the otd3-plus env step compiles ~35 % faster
+# at about the same run time, bit for bit the same distances (docs/performance.md, 2026-12-18).
+# Coordinates stay separate x and y arrays: a minor axis of 2 or 4 was measured ~40x slower on CPU.
+# Pedestrians stay unrolled (few, and fused with the robot's motion).
 
 
 def point_segment_distance(px: jax.Array, py: jax.Array, seg: jax.Array) -> jax.Array:
@@ -170,18 +171,13 @@ def _min_over_objects(best: jax.Array, fn, objects: jax.Array, mask: jax.Array, 
                       py: jax.Array) -> jax.Array:
     """min(best, fn(px, py, object)) over the objects (n, k) where mask (n,) holds. (shape of px)
 
-    Unrolled over the objects, except for a single query point: then one vector over the objects,
-    which compiles ~30-40 % faster and runs as fast or, with per-copy scenes (procgen), ~2.5x faster
-    (docs/performance.md). Either way the same distances, bit for bit.
+    One vector over the objects (the points get a trailing axis, `fn` broadcasts); the same
+    distances, bit for bit, as one object at a time.
     """
     if objects.shape[0] == 0:
         return best
-    if px.size == 1:
-        d = jnp.where(mask, fn(px[..., None], py[..., None], objects.T), FAR)
-        return jnp.minimum(best, jnp.min(d, axis=-1))
-    for j in range(objects.shape[0]):
-        best = jnp.minimum(best, jnp.where(mask[j], fn(px, py, objects[j]), FAR))
-    return best
+    d = jnp.where(mask, fn(px[..., None], py[..., None], objects.T), FAR)
+    return jnp.minimum(best, jnp.min(d, axis=-1))
 
 
 # The two queries below are jitted so that a step traces each once per shape: an env step calls
