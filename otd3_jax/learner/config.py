@@ -458,6 +458,13 @@ NAMED_PRESETS: dict[str, list[str]] = {
                   "total_steps=1024000",
                   "eval_every=10", "checkpoint_every=10", "checkpoint_buffer=false"],
 }
+# otd3-plus as a robot could run it: the filter reads only the lidar and odometry (scan), the sensors
+# are realistic (noise, dropped and spurious beams, one step of latency) with their levels redrawn at
+# every respawn, and a quarter of the copies walk among `procgen-fast` pedestrians (up to 1.0 m/s,
+# half by social force). Overrides still train as collisions (learner.override_reward), which is what
+# asks the network to need the filter rarely. docs/experiments.md says what it reaches.
+NAMED_PRESETS["otd3-field"] = [*NAMED_PRESETS["otd3-plus"], "env.safety_source=scan", "env.sensors=realistic",
+                               "env.sensor_randomize=true", "scenario=procgen+procgen-fast+train-crowded+train-rooms"]
 
 
 def parse_overrides(overrides: list[str]) -> TrainConfig:
