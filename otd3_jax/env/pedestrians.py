@@ -122,14 +122,11 @@ def move(peds: Pedestrians, v_pref: jax.Array, scene: Scene, robot_pos: jax.Arra
             vel = jnp.where(which == PED_MODELS.index("random_walk"), v_pref, vel)
     new_pos = peds.pos + vel * dt
 
-    def free_moves():  # One pedestrian at a time: vectorises over copies (see preferred_velocity).
-        b, oks = scene.bounds, []
-        for j in range(new_pos.shape[0]):
-            x, y = new_pos[j, 0], new_pos[j, 1]
-            inside = (x >= b[0] + ped_radius) & (x <= b[2] - ped_radius) & (y >= b[1] + ped_radius) & (
-                y <= b[3] - ped_radius)
-            oks.append(inside & (_static_clearance_xy(scene, x, y) >= ped_radius))
-        return jnp.stack(oks) if oks else jnp.zeros((0,), bool)
+    def free_moves():  # All pedestrians in one query: (P,) points against the scene's objects.
+        b, x, y = scene.bounds, new_pos[:, 0], new_pos[:, 1]
+        inside = (x >= b[0] + ped_radius) & (x <= b[2] - ped_radius) & (y >= b[1] + ped_radius) & (
+            y <= b[3] - ped_radius)
+        return inside & (_static_clearance_xy(scene, x, y) >= ped_radius)
 
     ok = materialize(free_moves, new_pos)
     return peds.replace(
