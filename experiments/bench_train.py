@@ -26,6 +26,18 @@
    state donated). On one machine the difference is what the cross-process collectives cost.
    The last lines then are `env_steps_per_s_<N>_p<P>=` and `updates_per_s_<N>_p<P>=`.
 
+4. Phases (`--phases --preset otd3-plus`): where a run's time goes, for `--phase-seeds` seeds (1 and 3)
+   as `experiments.train` builds it (`run._jitted`: seeds vmapped). Trace, lower and XLA-compile time of
+   the training chunk and of the evaluation, each alone (JAX's persistent cache off), then both
+   compiled side by side as `run` does (`run.compile_side_by_side`); env steps/s and updates/s of
+   the compiled chunk (learning on, best of `--repeats`). For one seed, the share of a chunk's step
+   spent in each part, read from its parts timed alone at the chunk's shapes (each a jitted
+   `lax.scan` of `--chunk-steps` iterations, its input fed from the carry so XLA cannot hoist it):
+   the env step (with the filter and the path hint), the env step without the filter (the filter's
+   share is the difference) and without the path hint, the demonstrator's labels of the copies'
+   observations, the buffer's insert + one batch's sample, and `updates_per_step` gradient updates.
+   The parts' sum beside the chunk's step says what fusing them in one program saves or costs.
+
 Timings are wall-clock on whatever JAX backend is default (CPU here). The last lines are
 `key=value`: `env_steps_per_s_<N>=`, `updates_per_s_<N>=` for each N, `chunk_compile_s=` (the largest
 over N), `buffer_us_10k=`, `buffer_us_1m=`, `buffer_ratio=`.
@@ -94,6 +106,183 @@ def bench_training(algo: str, num_envs: int, chunk_steps: int, repeats: int, see
     return dict(env_steps_per_s=steps_per_chunk / best, updates_per_s=upd_per_chunk / best,
                 chunk_compile_s=compile_s, obs_dim=tr.env.observation_size)
 
+
+def _best_of(fn: Callable[[], Any], repeats: int) -> float:
+    """Best wall time of `repeats` calls of fn() (after one warm-up call)."""
+    jax.block_until_ready(fn())
+    return min(_timed(fn)[1] for _ in range(repeats))
+
+
+def _looped(body: Callable, x: Any, iters: int) -> Callable[[], Any]:
+    """A jitted call running body(x') `iters` times, x' = x + 0 * (a carry the last result feeds), so XLA
+    cannot hoist the work out of the loop; returns a thunk for timing."""
+    leaves = [a for a in jax.tree.leaves(x) if jnp.issubdtype(a.dtype, jnp.floating)]
+    if not leaves:
+        raise ValueError("the part to time needs a float input to thread the carry through")
+
+    def run(x):
+        def step(c, _):
+            xc = jax.tree.map(lambda a: a + (0.0 * c).astype(a.dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, x)
+            out = body(xc)
+            return sum(jnp.sum(o.astype(jnp.float32)) * 0.0 for o in jax.tree.leaves(out)
+                       if jnp.issubdtype(o.dtype, jnp.number)) + c, None
+        return jax.lax.scan(step, jnp.float32(0.0), None, length=iters)[0]
+
+    f = jax.jit(run)
+    return lambda: f(x)
+
+
+def _part_shares(cfg, repeats: int) -> dict[str, float]:
+    """Milliseconds per vectorised step of each part of one seed's chunk, timed alone (see 4.)."""
+    from otd3_jax.learner import networks, train
+    from otd3_jax.learner.train import make_trainer, replace_config
+
+    tr = make_trainer(cfg)
+    env, n, k_steps = tr.env, cfg.num_envs, cfg.chunk_steps
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    obs = ts.env_state.obs
+    action = jax.random.uniform(jax.random.PRNGKey(1), (n, env.action_size), minval=-1.0, maxval=1.0)
+    ms = lambda thunk, iters: _best_of(thunk, repeats) / iters * 1e3  # noqa: E731
+    out = {}
+    out["env step"] = ms(_looped(lambda a: env.step_batch(ts.env_state, a), action, k_steps), k_steps)
+    for name, key in (("without the filter", "env.safety_filter"), ("without the path hint", "env.path_hint")):
+        if getattr(cfg.env, key.split(".")[1]):
+            other = make_trainer(replace_config(cfg, **{key: False}))
+            st = jax.jit(other.init)(jax.random.PRNGKey(0)).env_state
+            out[f"env step {name}"] = ms(_looped(lambda a, e=other.env, s=st: e.step_batch(s, a), action, k_steps),
+                                         k_steps)
+    demo = networks.demonstrator(cfg.learner.demo, env)
+    if demo is not None:
+        out["demonstrator labels"] = ms(_looped(demo, obs, k_steps), k_steps)
+    _, stored = jax.jit(lambda p, o, k: train.AGENTS[cfg.algo](cfg, env).act(p, o, k, jnp.int32(2**30)))(
+        ts.params, obs, jax.random.PRNGKey(2))
+    ts = ts.replace(buffer=ts.buffer.replace(col=jnp.int32(ts.buffer.columns)))  # Full: samples span it all.
+    sample = train.make_sample(cfg, train.goal_fns(cfg, env))
+    zeros_b, zeros_p = jnp.zeros((n,), bool), jnp.zeros((n, 2))
+
+    def buffer_part(o):
+        buf = buffer.insert(ts.buffer, o, stored, jnp.zeros((n,)), o, zeros_b, zeros_b, zeros_b, zeros_p, zeros_p,
+                            zeros_b, zeros_b)
+        return sample(buf, jax.random.PRNGKey(3))
+
+    out["buffer insert + sample"] = ms(_looped(buffer_part, obs, k_steps), k_steps)
+    ups = cfg.learner.updates_per_step
+    upd = jax.jit(lambda t, k: jax.lax.scan(tr.update, t, jax.random.split(k, ups * k_steps))[0].params)
+    out[f"{ups} gradient updates"] = _best_of(lambda: upd(ts, jax.random.PRNGKey(4)), repeats) / k_steps * 1e3
+    return out
+
+
+def phase_compile(preset: str, seeds: list[int], chunk_steps: int, extra: list[str]) -> dict[str, dict]:
+    """Compile times of `preset`'s chunk and evaluation per seed count, in this process (JAX's caches off).
+
+    Uses only what `experiments.train` uses (`run._jitted`, `run.run_keys`), so that it measures an older
+    commit's code as well (`--against`). 'run' is what `run` does: the two compiled side by side where the
+    code has `run.compile_side_by_side`, else one after the other.
+    """
+    from otd3_jax.learner import run as R
+    from otd3_jax.learner.config import parse_overrides
+
+    jax.config.update("jax_enable_compilation_cache", False)
+    out = {}
+    for ns in seeds:
+        cfg = parse_overrides([f"preset={preset}", f"num_seeds={ns}", "learning_starts=0",
+                               f"chunk_steps={chunk_steps}", *extra])
+        keys, eval_keys = R.run_keys(cfg.seed, ns)
+        t0 = time.perf_counter()
+        init, chunk, evaluate = R._jitted(cfg, keys, log=lambda s: None)
+        shapes = jax.eval_shape(init, keys)
+        r = dict(build=time.perf_counter() - t0)
+        for name, fn, args in (("chunk", chunk, (shapes,)), ("eval", evaluate, (shapes.params, eval_keys))):
+            t0 = time.perf_counter()
+            traced = fn.trace(*args)
+            t1 = time.perf_counter()
+            lowered = traced.lower()
+            t2 = time.perf_counter()
+            lowered.compile()
+            r.update({f"{name}_trace": t1 - t0, f"{name}_lower": t2 - t1, f"{name}_compile": time.perf_counter() - t2})
+        r["serial"] = r["chunk_compile"] + r["eval_compile"]
+        side = getattr(R, "compile_side_by_side", None)
+        if side is not None:
+            jax.clear_caches()  # Compile anew, not from the executables just built.
+            lowered = [chunk.lower(shapes), evaluate.lower(shapes.params, eval_keys)]
+            t0 = time.perf_counter()
+            side(lowered)
+            r["side_by_side"] = time.perf_counter() - t0
+        r["run"] = r.get("side_by_side", r["serial"])
+        out[str(ns)] = r
+    return out
+
+
+def _phase_compile_in(tree: str, args: argparse.Namespace) -> dict[str, dict]:
+    """`phase_compile` in a fresh process importing otd3_jax from `tree` (a checkout of any commit)."""
+    import json
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, os.path.abspath(__file__), "--phase-worker", "--preset", args.preset, "--chunk-steps",
+           str(args.chunk_steps), "--phase-seeds", *map(str, args.phase_seeds), "--set", *args.set]
+    env = dict(os.environ, PYTHONPATH=os.path.abspath(tree), OTD3_JAX_CACHE="")
+    res = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = [x for x in res.stdout.splitlines() if x.startswith("PHASE ")]
+    if res.returncode or not lines:
+        raise RuntimeError(f"the compile worker on {tree} exited with {res.returncode}:\n{res.stdout[-3000:]}")
+    return json.loads(lines[-1][len("PHASE "):])
+
+
+def bench_phases(args: argparse.Namespace) -> list[str]:
+    """Section 4: compile times (this tree and `--against`, interleaved), run times and the parts' shares."""
+    from otd3_jax.learner import run as R
+    from otd3_jax.learner.config import parse_overrides
+
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    trees = {"this": here, **({"against": args.against} if args.against else {})}
+    times: dict[str, list[dict]] = {t: [] for t in trees}
+    for _ in range(args.phase_repeats):  # Interleaved, so a burst of load hits both trees alike.
+        for name, tree in trees.items():
+            times[name].append(_phase_compile_in(tree, args))
+    results = []
+    for ns in map(str, args.phase_seeds):
+        for name, tree in trees.items():
+            best = {k: min(r[ns][k] for r in times[name]) for k in times[name][0][ns]}
+            side = f", side by side {best['side_by_side']:.1f} s" if "side_by_side" in best else ""
+            print(f"  {ns} seed(s), {name} ({tree}): build {best['build']:.1f} s; chunk: trace {best['chunk_trace']:.1f} s, "
+                  f"lower {best['chunk_lower']:.1f} s, compile {best['chunk_compile']:.1f} s; evaluation: trace "
+                  f"{best['eval_trace']:.1f} s, lower {best['eval_lower']:.1f} s, compile {best['eval_compile']:.1f} s; "
+                  f"chunk + evaluation one after the other {best['serial']:.1f} s{side}", flush=True)
+            results.append(f"compile_s_{ns}_{name}={best['run']:.1f}")
+        if args.against:
+            ratio = min(r[ns]["run"] for r in times["this"]) / min(r[ns]["run"] for r in times["against"])
+            print(f"  {ns} seed(s): chunk + evaluation compile as run does it, this / against = {ratio:.2f}")
+            results.append(f"compile_ratio_{ns}={ratio:.3f}")
+    if args.skip_train:
+        return results
+    for ns in args.phase_seeds:  # Run times, this tree only.
+        cfg = parse_overrides([f"preset={args.preset}", f"num_seeds={ns}", "learning_starts=0",
+                               f"chunk_steps={args.chunk_steps}", *args.set])
+        keys, eval_keys = R.run_keys(cfg.seed, ns)
+        init, chunk, evaluate = R._jitted(cfg, keys, log=lambda s: None)
+        ts = init(keys)
+        ts, _ = jax.block_until_ready(chunk(ts))  # Compile, and fill the buffer past one batch.
+        best, u0, e0 = float("inf"), int(jnp.sum(ts.updates)), int(jnp.sum(ts.env_steps))
+        for _ in range(args.repeats):
+            (ts, _), dt = _timed(lambda: chunk(ts))
+            best = min(best, dt)
+        ups = (int(jnp.sum(ts.updates)) - u0) / args.repeats / best
+        steps = (int(jnp.sum(ts.env_steps)) - e0) / args.repeats / best
+        jax.block_until_ready(evaluate(ts.params, eval_keys))
+        _, eval_s = _timed(lambda: evaluate(ts.params, eval_keys))
+        step_ms = best / args.chunk_steps * 1e3
+        print(f"  {ns} seed(s): {steps:,.0f} env steps/s and {ups:,.1f} updates/s over all seeds "
+              f"({step_ms:.1f} ms per vectorised step); one evaluation {eval_s:.1f} s", flush=True)
+        results += [f"env_steps_per_s_{ns}={steps:.0f}", f"updates_per_s_{ns}={ups:.1f}"]
+        if ns == 1:
+            parts = _part_shares(cfg, args.repeats)
+            for name, v in parts.items():
+                print(f"    {name:34s} {v:7.2f} ms per step ({100 * v / step_ms:5.1f} % of the chunk's step)")
+            total = sum(v for k, v in parts.items() if "without" not in k)
+            print(f"    sum of the parts (env step, demonstrator, buffer, updates) {total:.2f} ms against {step_ms:.2f} ms "
+                  f"for the chunk's step")
+    return results
 
 def bench_layout(algo: str, num_envs: int, chunk_steps: int, repeats: int, seed: int, extra: list[str],
                  distributed: list[str]) -> dict[str, float] | None:
@@ -259,8 +448,20 @@ def main() -> None:
     ap.add_argument("--skip-buffer", action="store_true", help="only the training benchmark")
     ap.add_argument("--processes", type=int, nargs="+", default=[],
                     help="process counts to compare over max(P) devices, e.g. 1 2 (replaces 1. and 2.)")
+    ap.add_argument("--phases", action="store_true", help="where a preset's time goes (section 4; replaces 1. and 2.)")
+    ap.add_argument("--preset", default="otd3-plus", help="--phases: the named preset to measure")
+    ap.add_argument("--phase-seeds", type=int, nargs="+", default=[1, 3], help="--phases: seed counts")
+    ap.add_argument("--phase-repeats", type=int, default=1, help="--phases: compile measurements per tree (best kept)")
+    ap.add_argument("--against", default="", metavar="DIR",
+                    help="--phases: a checkout of another commit whose compile times to measure interleaved")
+    ap.add_argument("--phase-worker", action="store_true", help=argparse.SUPPRESS)  # One tree's compile times.
     ap.add_argument("--layout-worker", action="store_true", help=argparse.SUPPRESS)  # One process of --processes.
     args, rest = ap.parse_known_args()
+    if args.phase_worker:
+        import json
+
+        print("PHASE " + json.dumps(phase_compile(args.preset, args.phase_seeds, args.chunk_steps, args.set)), flush=True)
+        return
     if args.layout_worker:  # Distributed keys come after --set's overrides.
         import json
 
@@ -280,6 +481,19 @@ def main() -> None:
         ap.error(f"--num-envs {args.num_envs}: every value must be >= 1")
 
     t_start = time.perf_counter()
+    if args.phases:
+        if any(n < 1 for n in args.phase_seeds):
+            ap.error(f"--phase-seeds {args.phase_seeds}: every value must be >= 1")
+        from otd3_jax.learner.config import NAMED_PRESETS
+
+        if args.preset not in NAMED_PRESETS:
+            ap.error(f"--preset {args.preset!r}: must be one of {tuple(NAMED_PRESETS)}")
+        print(f"PHASES preset={args.preset} seeds={args.phase_seeds} chunk_steps={args.chunk_steps} "
+              f"repeats={args.repeats} cores={os.cpu_count()} jax={jax.__version__}")
+        results = bench_phases(args)
+        print(f"total_s={time.perf_counter() - t_start:.1f}")
+        print("\n".join(results))
+        return
     if args.processes:
         if any(p < 1 for p in args.processes) or any(max(args.processes) % p for p in args.processes):
             ap.error(f"--processes {args.processes}: each must be >= 1 and divide the largest")

@@ -11,7 +11,8 @@ policy (trained, or hint: the planner alone, driving at the path hint's waypoint
 options; or dwa: the dynamic-window local planner `otd3_jax.dwa`, under the same options, heading for
 the hint's waypoint when the run has the hint, docs/baselines.md), filter (on: the run's env options,
 its safety filter included; off: env.safety_filter=false, the policy's own actions executed
-unfiltered), targets and copies (per fixed
+unfiltered), sensors and safety_source (default: the run's; ideal | realistic, oracle | scan: the
+same policy under other sensors or another filter), targets and copies (per fixed
 scenario and evaluation seed: 100 and 16), list_targets
 (targets per layout of a layout list and evaluation seed: 25), out_dir (default
 eval/<policy folder>/benchmark-<split>[-hint|-dwa][-filter-off]).
@@ -42,6 +43,8 @@ class BenchmarkConfig:
     split: str = "dev"
     policy: str = "trained"  # trained | hint | dwa
     filter: bool = True  # on / true: the run's env options; off / false: env.safety_filter=false (unfiltered)
+    sensors: str = ""  # '': the run's; ideal | realistic (env.sensors, D14)
+    safety_source: str = ""  # '': the run's; oracle | scan (env.safety_source: what the filter reads)
     targets: int = 100
     copies: int = 16
     list_targets: int = 25
@@ -59,6 +62,11 @@ def parse(argv: list[str]) -> BenchmarkConfig:
         raise ValueError(f"split={cfg.split!r} is invalid: must be one of {sorted(SPLITS)}")
     if cfg.policy not in ("trained", "hint", "dwa"):
         raise ValueError(f"policy={cfg.policy!r} is invalid: must be 'trained', 'hint' or 'dwa'")
+    from otd3_jax.env.types import SAFETY_SOURCES, SENSOR_MODELS
+
+    for k, allowed in (("sensors", SENSOR_MODELS), ("safety_source", SAFETY_SOURCES)):
+        if getattr(cfg, k) not in ("", *allowed):
+            raise ValueError(f"{k}={getattr(cfg, k)!r} is invalid: must be '' (the run's) or one of {allowed}")
     for k in ("targets", "copies", "list_targets"):
         if getattr(cfg, k) < 1:
             raise ValueError(f"{k}={getattr(cfg, k)} is invalid: must be >= 1")
@@ -66,18 +74,27 @@ def parse(argv: list[str]) -> BenchmarkConfig:
 
 
 def default_out_dir(cfg: BenchmarkConfig) -> str:
-    """eval/<policy folder>/benchmark-<split>[-hint|-dwa]: never inside the policy folder (pretrained/ stays clean)."""
+    """eval/<policy folder>/benchmark-<split>[-hint|-dwa][-filter-off][-<sensors>][-<safety_source>]: never
+    inside the policy folder (pretrained/ stays clean)."""
     name = os.path.basename(os.path.normpath(cfg.run_dir))
     return os.path.join("eval", name, f"benchmark-{cfg.split}" + ("" if cfg.policy == "trained" else f"-{cfg.policy}")
-                        + ("" if cfg.filter else "-filter-off"))
+                        + ("" if cfg.filter else "-filter-off") + "".join(f"-{v}" for v in (cfg.sensors, cfg.safety_source) if v))
+
+
+def env_overrides(cfg: BenchmarkConfig) -> tuple[str, ...]:
+    """The env options the benchmark changes from the run's: the filter off, other sensors or filter source."""
+    return (() if cfg.filter else ("env.safety_filter=false",)) + tuple(
+        f"env.{k}={getattr(cfg, k)}" for k in ("sensors", "safety_source") if getattr(cfg, k))
 
 
 LABELS = {"trained": "", "hint": " (planner alone)", "dwa": " (DWA)"}
 
 
-def row_label(run_dir: str, policy: str, filter_on: bool) -> str:
-    """A benchmark's name in titles and comparisons: the policy folder, the scripted policy, the filter."""
-    return os.path.basename(os.path.normpath(run_dir)) + LABELS[policy] + ("" if filter_on else ", filter off")
+def row_label(run_dir: str, policy: str, filter_on: bool, changed: dict | None = None) -> str:
+    """A benchmark's name in titles and comparisons: the policy folder, the scripted policy, the filter,
+    and the env options it changed from the run's (`changed`: {"sensors": ..., "safety_source": ...})."""
+    return (os.path.basename(os.path.normpath(run_dir)) + LABELS[policy] + ("" if filter_on else ", filter off")
+            + "".join(f", {k}={v}" for k, v in (changed or {}).items() if v))
 
 
 def run(cfg: BenchmarkConfig, log=print) -> dict:
@@ -89,11 +106,12 @@ def run(cfg: BenchmarkConfig, log=print) -> dict:
 
     split = SPLITS[cfg.split]
     res = evaluate_split(cfg.run_dir, cfg.split, cfg.targets, cfg.copies, log=log,
-                         env_overrides=() if cfg.filter else ("env.safety_filter=false",),
+                         env_overrides=env_overrides(cfg),
                          scripted="" if cfg.policy == "trained" else cfg.policy, list_targets=cfg.list_targets)
     tcfg, dt, clusters = res["_config"], res["_env"].params.dt, res["_clusters"]
     rows = {name: summarize(res[name], dt, clusters[name]) for name in split.scenarios}
-    name = row_label(cfg.run_dir, cfg.policy, cfg.filter)
+    changed = {k: getattr(cfg, k) for k in ("sensors", "safety_source") if getattr(cfg, k)}
+    name = row_label(cfg.run_dir, cfg.policy, cfg.filter, changed)
     seeds = tcfg.num_seeds if cfg.policy == "trained" else 1
     units = (f"{seeds} training seeds x episodes" if seeds > 1 else
              "episodes (one training seed)" if cfg.policy == "trained" else "episodes (a script: no training seed)")
@@ -110,7 +128,7 @@ def run(cfg: BenchmarkConfig, log=print) -> dict:
     save_attempts(os.path.join(out_dir, "attempts.npz"), {n: res[n] for n in split.scenarios}, clusters)
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump({"run_dir": cfg.run_dir, "split": cfg.split, "policy": cfg.policy,
-                   "filter": "on" if cfg.filter else "off",
+                   "filter": "on" if cfg.filter else "off", "changed": changed,
                    "seeds": list(split.seeds), "training_seeds": seeds, "targets": cfg.targets,
                    "copies": cfg.copies, "list_targets": cfg.list_targets, "uses_at_run_time": uses, "sensors": sensors,
                    "env": {k: v for k, v in sorted(env_kwargs(tcfg).items()) if isinstance(v, (bool, int, float, str))},

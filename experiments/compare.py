@@ -72,7 +72,7 @@ def parse(argv: list[str]) -> CompareConfig:
 def _label(summary: dict) -> str:
     from experiments.benchmark import row_label
 
-    return row_label(summary["run_dir"], summary["policy"], summary["filter"] != "off")
+    return row_label(summary["run_dir"], summary["policy"], summary["filter"] != "off", summary.get("changed"))
 
 
 def compare(cfg: CompareConfig, log=print) -> list[dict]:

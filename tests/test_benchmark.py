@@ -36,6 +36,18 @@ def test_default_out_dir_is_outside_the_policy_folder():
     assert benchmark.parse([f"run_dir={OTD3}", "filter=on"]).filter is True
 
 
+def test_other_sensors_and_filter_source_are_env_overrides(capsys):
+    cfg = benchmark.parse([f"run_dir={OTD3}", "split=dev", "sensors=realistic", "safety_source=scan", "filter=off"])
+    assert benchmark.env_overrides(cfg) == ("env.safety_filter=false", "env.sensors=realistic", "env.safety_source=scan")
+    assert benchmark.default_out_dir(cfg).endswith("benchmark-dev-filter-off-realistic-scan")
+    assert benchmark.row_label(OTD3, "dwa", True, {"sensors": "realistic", "safety_source": ""}) == \
+        "otd3 (DWA), sensors=realistic"
+    assert benchmark.env_overrides(benchmark.parse([f"run_dir={OTD3}"])) == ()  # The run's options.
+    assert benchmark.main([f"run_dir={OTD3}", "sensors=noisy"]) == 2
+    assert "sensors='noisy' is invalid: must be '' (the run's) or one of ('ideal', 'realistic')" in capsys.readouterr().err
+    assert benchmark.main([f"run_dir={OTD3}", "safety_source=lidar"]) == 2
+
+
 @pytest.mark.slow
 def test_small_dev_benchmark_writes_one_table(tmp_path):
     """One row per dev scenario; the layout list runs one copy per layout; intervals over 3 training seeds."""

@@ -355,3 +355,15 @@ def test_scenario_mixture_splits_copies():
     np.testing.assert_array_equal(np.asarray(ts.env_state.pipeline_state.scenario.num_peds), peds)
     with pytest.raises(ValueError, match="nowhere"):
         T.make_trainer(tiny("scenario=train-dynamic2+nowhere"))
+
+
+def test_compile_side_by_side_gives_the_programs_compiled_one_after_the_other():
+    from otd3_jax.learner.run import compile_side_by_side
+
+    x = jnp.arange(6.0)
+    lowered = [jax.jit(lambda v: jnp.cumsum(v) * 2.0).lower(x), jax.jit(lambda v: jnp.sin(v) + v).lower(x)]
+    both = compile_side_by_side(lowered)
+    assert len(both) == 2
+    for compiled, lo in zip(both, lowered):
+        assert jnp.array_equal(compiled(x), lo.compile()(x))
+    assert jnp.array_equal(compile_side_by_side(lowered[:1])[0](x), jnp.cumsum(x) * 2.0)

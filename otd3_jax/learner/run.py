@@ -20,6 +20,7 @@ A run whose checkpoint already covers `total_steps` is left as it is ("nothing l
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import math
@@ -468,6 +469,19 @@ def enable_compilation_cache() -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+def compile_side_by_side(lowered: Sequence[Any]) -> list[Any]:
+    """XLA-compile lowered programs (`jax.jit(f).lower(...)`) in threads, one each; the compiled ones in order.
+
+    XLA's CPU compiler works on one program on one core and releases the GIL, so the training chunk and
+    the evaluation compile side by side in about the time of the larger one (docs/performance.md).
+    The programs and their results are the same as compiled one after the other.
+    """
+    if len(lowered) < 2:
+        return [lo.compile() for lo in lowered]
+    with concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
+        return list(pool.map(lambda lo: lo.compile(), lowered))
+
+
 def _jitted(cfg: config.TrainConfig, train_keys: jax.Array, log, env=None, eval_env=None):
     """Jitted (init, chunk, evaluate) over the run's seeds: vmapped for several seeds, else sharded
     over the global devices' 'data' mesh (every process's) when there are several. Builds; compiles
@@ -653,7 +667,7 @@ def run(cfg: config.TrainConfig, log=print, progress_fn=None, env=None, eval_env
         # Lowered from the fresh state's shapes, not from `ts`: a restored state's arrays are committed to
         # their device, lower with sharding annotations, and would miss the cache a fresh run filled.
         fresh = jax.eval_shape(init, train_keys)
-        chunk, evaluate = chunk.lower(fresh).compile(), evaluate.lower(fresh.params, eval_keys).compile()
+        chunk, evaluate = compile_side_by_side([chunk.lower(fresh), evaluate.lower(fresh.params, eval_keys)])
         compile_s = time.perf_counter() - t0
         log(f"compiled in {compile_s:.1f}s")
         ts, last_eval = _train(cfg, run_dir, ts, range(start_chunk, n_chunks), chunk,
