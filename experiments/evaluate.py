@@ -114,6 +114,13 @@ def evaluate_split(path: str, split: str, targets: int = 100, copies: int = 16, 
                      progress)
 
 
+def evaluation_overrides(trained_cfg, env_overrides: tuple[str, ...] = ()) -> tuple[str, ...]:
+    """The env options an evaluation changes from the policy's training config: `env_overrides`, after
+    env.sensor_randomize=false when it trained with randomised sensor levels (a training-time domain
+    randomisation: policies are evaluated at the sensors' nominal levels; a later override still wins)."""
+    return (("env.sensor_randomize=false",) if trained_cfg.env.sensor_randomize else ()) + tuple(env_overrides)
+
+
 def _evaluate(path: str, scenarios: list[str], targets: int, copies: int, seeds: tuple[int, ...], log,
               env_overrides: tuple[str, ...], scripted: bool | str, list_targets: int, progress: bool) -> dict:
     """Run the protocol for the policy at `path` on each scenario.
@@ -146,6 +153,7 @@ def _evaluate(path: str, scenarios: list[str], targets: int, copies: int, seeds:
     enable_compilation_cache()
     scripted = "hint" if scripted is True else (scripted or "")
     cfg = trained_cfg = policy_config(path)
+    env_overrides = evaluation_overrides(trained_cfg, env_overrides)
     if env_overrides:  # Checked before anything loads or compiles.
         cfg = validate(merge_overrides(cfg, list(env_overrides), what="env option"))
         before = env_kwargs(trained_cfg)

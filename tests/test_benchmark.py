@@ -59,3 +59,17 @@ def test_small_dev_benchmark_writes_one_table(tmp_path):
     assert (tmp_path / "distributions.png").stat().st_size > 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["seeds"] == [0] and 0.0 <= summary["rows"]["eval-2"]["success_rate"][0] <= 1.0
+
+
+def test_randomised_sensor_levels_are_evaluated_at_their_nominal_levels():
+    from experiments.evaluate import evaluation_overrides
+    from otd3_jax.learner.config import merge_overrides, validate
+    from otd3_jax.learner.run import policy_config
+
+    field = policy_config(os.path.join(ROOT, "pretrained", "otd3-field"))
+    assert field.env.sensor_randomize and field.env.sensors == "realistic"
+    over = evaluation_overrides(field, ("env.sensors=ideal",))
+    assert over == ("env.sensor_randomize=false", "env.sensors=ideal")
+    cfg = validate(merge_overrides(field, list(over), what="env option"))  # Ideal sensors: valid once not randomised.
+    assert cfg.env.sensors == "ideal" and not cfg.env.sensor_randomize
+    assert evaluation_overrides(policy_config(OTD3), ("env.safety_filter=false",)) == ("env.safety_filter=false",)
