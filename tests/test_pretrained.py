@@ -45,11 +45,16 @@ def test_load_policy_rejects_a_folder_without_one(tmp_path):
 
 
 def test_pretrained_otd3_plus_is_its_preset():
-    """pretrained/otd3-plus was trained by `preset=otd3-plus num_seeds=3`: its saved config is the
-    preset's in every key but where the run lived and its logging."""
+    """pretrained/otd3-plus and otd3-field were trained by `preset=<name> num_seeds=3`: each saved config
+    is the preset's in every key but where the run lived and its logging."""
     from otd3_jax.learner.config import parse_overrides
     from otd3_jax.learner.run import config_changes, policy_config
 
-    saved = policy_config(os.path.join(ROOT, "otd3-plus"))
-    preset = parse_overrides(["preset=otd3-plus", "num_seeds=3"])
-    assert config_changes(saved, preset) == {}
+    for name in ("otd3-plus", "otd3-field"):
+        saved = policy_config(os.path.join(ROOT, name))
+        preset = parse_overrides([f"preset={name}", "num_seeds=3"])
+        changes = config_changes(saved, preset)
+        changes.pop("progress", None)  # The progress bar: logging only (otd3-field trained with it off).
+        assert changes == {}, name
+    field = policy_config(os.path.join(ROOT, "otd3-field")).env
+    assert (field.safety_source, field.sensors, field.sensor_randomize) == ("scan", "realistic", True)
