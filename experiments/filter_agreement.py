@@ -1,0 +1,111 @@
+"""How often the scan-only filter agrees with the oracle: its false alarms and its misses (docs/method.md D6).
+
+    python -m experiments.filter_agreement run_dir=pretrained/otd3-field scenario=eval-3 sensors=realistic
+
+The policy (each training seed in turn) drives `copies` copies for `steps` steps under the scan
+filter (`env.safety_source=scan`, the given sensors at their nominal levels); at every step the twist
+it asked for is also checked by the oracle (`NavEnv.is_safe`: the true pedestrian state, the same
+margin and horizon). Printed, over all seeds, copies and steps: the override rate; the share of the
+scan filter's overrides the oracle would not have made (false alarms); the share of steps whose asked
+twist the oracle calls unsafe (what a perfect filter would have to replace); and the share of those
+the scan filter let through (misses). Keys: run_dir, scenario (eval-1 | eval-2 | eval-3; the test
+split's evaluation seeds are refused), seed (evaluation seed, 0), sensors (ideal | realistic), copies
+(16), steps (600). A diagnostic of the dev split: episodes auto-reset, nothing is pooled by attempt.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from experiments import check_run_dir, main_of
+
+
+@dataclass
+class AgreementConfig:
+    run_dir: str = ""
+    scenario: str = "eval-3"
+    seed: int = 0
+    sensors: str = "realistic"
+    copies: int = 16
+    steps: int = 600
+
+
+def parse(argv: list[str]) -> AgreementConfig:
+    """AgreementConfig from `key=value` arguments; ValueError names a bad key or value (before compiling)."""
+    from otd3_jax.env.types import SENSOR_MODELS
+    from otd3_jax.learner.config import merge_overrides
+    from otd3_jax.splits import refuse_test
+
+    cfg = merge_overrides(AgreementConfig, argv, what="argument")
+    check_run_dir(cfg.run_dir)
+    if cfg.scenario not in ("eval-1", "eval-2", "eval-3"):
+        raise ValueError(f"scenario={cfg.scenario!r} is invalid: must be one of ('eval-1', 'eval-2', 'eval-3')")
+    if cfg.sensors not in SENSOR_MODELS:
+        raise ValueError(f"sensors={cfg.sensors!r} is invalid: must be one of {SENSOR_MODELS}")
+    for k in ("copies", "steps"):
+        if getattr(cfg, k) < 1:
+            raise ValueError(f"{k}={getattr(cfg, k)} is invalid: must be >= 1")
+    refuse_test(seeds=[("seed", cfg.seed)])
+    return cfg
+
+
+def agreement(cfg: AgreementConfig) -> dict[str, int]:
+    """Counts over seeds x copies x steps: steps, overrides, overrides the oracle would not make,
+    oracle-unsafe asked twists, and those the scan filter let through."""
+    import jax
+    import numpy as np
+
+    import otd3_jax.env as E
+    from otd3_jax.env import kinematics
+    from otd3_jax.learner.config import env_kwargs, merge_overrides, validate
+    from otd3_jax.learner.run import load_policy
+
+    params, tcfg, policy = load_policy(cfg.run_dir)
+    tcfg = validate(merge_overrides(tcfg, ["env.safety_filter=true", "env.safety_source=scan",
+                                           f"env.sensors={cfg.sensors}", "env.sensor_randomize=false"],
+                                    what="env option"))
+    kw = env_kwargs(tcfg)
+    env, oracle = E.make(cfg.scenario, **kw), E.make(cfg.scenario, **dict(kw, safety_source="oracle"))
+    seeds = jax.tree.leaves(params)[0].shape[0] if tcfg.num_seeds > 1 else 1
+
+    @jax.jit
+    def rollout(p, key):
+        def body(st, _):
+            action = policy(p, st.obs)
+            es = st.pipeline_state
+            executed = es.pending if env.params.realistic else action  # The twist this step executes (latency).
+            twist, _ = jax.vmap(lambda a: kinematics.execute(a, env.params))(executed)
+            safe = jax.vmap(oracle.is_safe)(es, twist)
+            nxt = env.step_batch(st, action)
+            return nxt, (nxt.metrics["overrides"] > 0.5, safe)
+
+        st = jax.vmap(env.reset)(jax.random.split(key, cfg.copies))
+        return jax.lax.scan(body, st, None, length=cfg.steps)[1]
+
+    out = dict(steps=0, overrides=0, false_alarms=0, oracle_unsafe=0, misses=0)
+    for s in range(seeds):
+        p = jax.tree.map(lambda x: x[s], params) if tcfg.num_seeds > 1 else params
+        ov, safe = (np.asarray(x) for x in rollout(p, jax.random.PRNGKey(cfg.seed)))
+        for k, v in dict(steps=ov.size, overrides=ov.sum(), false_alarms=(ov & safe).sum(),
+                         oracle_unsafe=(~safe).sum(), misses=(~ov & ~safe).sum()).items():
+            out[k] += int(v)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    def body(args: list[str]) -> int:
+        cfg = parse(args)
+        c = agreement(cfg)
+        share = lambda a, b: a / max(b, 1)  # noqa: E731
+        print(f"{cfg.run_dir} on {cfg.scenario} (seed {cfg.seed}), scan filter, {cfg.sensors} sensors: {c}")
+        print(f"override rate {share(c['overrides'], c['steps']):.3f}; false alarms (the oracle would keep the "
+              f"twist) {share(c['false_alarms'], c['overrides']):.3f} of the overrides; asked twists the oracle "
+              f"calls unsafe {share(c['oracle_unsafe'], c['steps']):.3f} of the steps, of them let through "
+              f"(misses) {share(c['misses'], c['oracle_unsafe']):.3f}")
+        return 0
+
+    return main_of(body, argv, __doc__)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,31 @@
+"""experiments.filter_agreement: arguments, the test split's door, and (slow) a tiny run's counts."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from experiments import filter_agreement
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+FIELD = os.path.join(ROOT, "pretrained", "otd3-field")
+
+
+def test_bad_arguments_and_test_seeds_are_refused(capsys):
+    assert filter_agreement.main([f"run_dir={FIELD}", "scenario=procgen-test"]) == 2
+    assert "scenario='procgen-test' is invalid" in capsys.readouterr().err
+    assert filter_agreement.main([f"run_dir={FIELD}", "sensors=noisy"]) == 2
+    assert filter_agreement.main([f"run_dir={FIELD}", "copies=0"]) == 2
+    assert filter_agreement.main([f"run_dir={FIELD}", "seed=1009"]) == 2  # A test-split evaluation seed.
+    assert "1009" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_tiny_run_counts_are_consistent():
+    c = filter_agreement.agreement(filter_agreement.parse([f"run_dir={FIELD}", "copies=4", "steps=30"]))
+    assert c["steps"] == 3 * 4 * 30
+    assert 0 <= c["false_alarms"] <= c["overrides"] <= c["steps"]
+    assert 0 <= c["misses"] <= c["oracle_unsafe"] <= c["steps"]
+    # Every override is either a false alarm or caught an oracle-unsafe twist.
+    assert c["overrides"] - c["false_alarms"] == c["oracle_unsafe"] - c["misses"]
