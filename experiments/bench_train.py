@@ -52,6 +52,7 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from otd3_jax.learner import buffer
 
@@ -105,6 +106,25 @@ def bench_training(algo: str, num_envs: int, chunk_steps: int, repeats: int, see
           f"{cfg.learner.updates_per_step} buffer_columns={ts.buffer.columns} fill_chunks={fills}")
     return dict(env_steps_per_s=steps_per_chunk / best, updates_per_s=upd_per_chunk / best,
                 chunk_compile_s=compile_s, obs_dim=tr.env.observation_size)
+
+
+def _chunk_rates(chunk: Callable, ts: Any, repeats: int) -> tuple[Any, float, float, float]:
+    """(state, best chunk seconds, env steps/s, updates/s) over `repeats` timed calls of a compiled chunk;
+    counters summed over seeds when they are vmapped."""
+    count = lambda x: int(np.sum(np.asarray(x)))  # noqa: E731
+    best, u0, e0 = float("inf"), count(ts.updates), count(ts.env_steps)
+    for _ in range(repeats):
+        (ts, _), dt = _timed(lambda: chunk(ts))
+        best = min(best, dt)
+    return (ts, best, (count(ts.env_steps) - e0) / repeats / best, (count(ts.updates) - u0) / repeats / best)
+
+
+def _phase_config(preset: str, num_seeds: int, chunk_steps: int, extra: list[str]):
+    """The TrainConfig `--phases` measures: the preset, learning from the first step."""
+    from otd3_jax.learner.config import parse_overrides
+
+    return parse_overrides([f"preset={preset}", f"num_seeds={num_seeds}", "learning_starts=0",
+                            f"chunk_steps={chunk_steps}", *extra])
 
 
 def _best_of(fn: Callable[[], Any], repeats: int) -> float:
@@ -180,13 +200,11 @@ def phase_compile(preset: str, seeds: list[int], chunk_steps: int, extra: list[s
     code has `run.compile_side_by_side`, else one after the other.
     """
     from otd3_jax.learner import run as R
-    from otd3_jax.learner.config import parse_overrides
 
     jax.config.update("jax_enable_compilation_cache", False)
     out = {}
     for ns in seeds:
-        cfg = parse_overrides([f"preset={preset}", f"num_seeds={ns}", "learning_starts=0",
-                               f"chunk_steps={chunk_steps}", *extra])
+        cfg = _phase_config(preset, ns, chunk_steps, extra)
         keys, eval_keys = R.run_keys(cfg.seed, ns)
         t0 = time.perf_counter()
         init, chunk, evaluate = R._jitted(cfg, keys, log=lambda s: None)
@@ -232,7 +250,6 @@ def _phase_compile_in(tree: str, args: argparse.Namespace) -> dict[str, dict]:
 def bench_phases(args: argparse.Namespace) -> list[str]:
     """Section 4: compile times (this tree and `--against`, interleaved), run times and the parts' shares."""
     from otd3_jax.learner import run as R
-    from otd3_jax.learner.config import parse_overrides
 
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     trees = {"this": here, **({"against": args.against} if args.against else {})}
@@ -257,18 +274,12 @@ def bench_phases(args: argparse.Namespace) -> list[str]:
     if args.skip_train:
         return results
     for ns in args.phase_seeds:  # Run times, this tree only.
-        cfg = parse_overrides([f"preset={args.preset}", f"num_seeds={ns}", "learning_starts=0",
-                               f"chunk_steps={args.chunk_steps}", *args.set])
+        cfg = _phase_config(args.preset, ns, args.chunk_steps, args.set)
         keys, eval_keys = R.run_keys(cfg.seed, ns)
         init, chunk, evaluate = R._jitted(cfg, keys, log=lambda s: None)
         ts = init(keys)
         ts, _ = jax.block_until_ready(chunk(ts))  # Compile, and fill the buffer past one batch.
-        best, u0, e0 = float("inf"), int(jnp.sum(ts.updates)), int(jnp.sum(ts.env_steps))
-        for _ in range(args.repeats):
-            (ts, _), dt = _timed(lambda: chunk(ts))
-            best = min(best, dt)
-        ups = (int(jnp.sum(ts.updates)) - u0) / args.repeats / best
-        steps = (int(jnp.sum(ts.env_steps)) - e0) / args.repeats / best
+        ts, best, steps, ups = _chunk_rates(chunk, ts, args.repeats)
         jax.block_until_ready(evaluate(ts.params, eval_keys))
         _, eval_s = _timed(lambda: evaluate(ts.params, eval_keys))
         step_ms = best / args.chunk_steps * 1e3
@@ -302,12 +313,8 @@ def bench_layout(algo: str, num_envs: int, chunk_steps: int, repeats: int, seed:
     (ts, _), first_s = _timed(lambda: chunk(ts))  # Compile + one chunk.
     while int(buffer.size(ts.buffer)) < cfg.learner.batch_size:  # Small N: fill one batch first.
         ts, _ = jax.block_until_ready(chunk(ts))
-    best, u0, e0 = float("inf"), int(ts.updates), int(ts.env_steps)
-    for _ in range(repeats):
-        (ts, _), dt = _timed(lambda: chunk(ts))
-        best = min(best, dt)
-    out = dict(env_steps_per_s=(int(ts.env_steps) - e0) / repeats / best,
-               updates_per_s=(int(ts.updates) - u0) / repeats / best, first_chunk_s=first_s)
+    ts, _, steps, ups = _chunk_rates(chunk, ts, repeats)
+    out = dict(env_steps_per_s=steps, updates_per_s=ups, first_chunk_s=first_s)
     return out if dist.is_primary() else None
 
 

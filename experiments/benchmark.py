@@ -78,13 +78,18 @@ def default_out_dir(cfg: BenchmarkConfig) -> str:
     inside the policy folder (pretrained/ stays clean)."""
     name = os.path.basename(os.path.normpath(cfg.run_dir))
     return os.path.join("eval", name, f"benchmark-{cfg.split}" + ("" if cfg.policy == "trained" else f"-{cfg.policy}")
-                        + ("" if cfg.filter else "-filter-off") + "".join(f"-{v}" for v in (cfg.sensors, cfg.safety_source) if v))
+                        + ("" if cfg.filter else "-filter-off") + "".join(f"-{v}" for v in changed_options(cfg).values()))
+
+
+def changed_options(cfg: BenchmarkConfig) -> dict[str, str]:
+    """{"sensors": ..., "safety_source": ...}: the ones given, which replace the run's env options."""
+    return {k: getattr(cfg, k) for k in ("sensors", "safety_source") if getattr(cfg, k)}
 
 
 def env_overrides(cfg: BenchmarkConfig) -> tuple[str, ...]:
     """The env options the benchmark changes from the run's: the filter off, other sensors or filter source."""
     return (() if cfg.filter else ("env.safety_filter=false",)) + tuple(
-        f"env.{k}={getattr(cfg, k)}" for k in ("sensors", "safety_source") if getattr(cfg, k))
+        f"env.{k}={v}" for k, v in changed_options(cfg).items())
 
 
 LABELS = {"trained": "", "hint": " (planner alone)", "dwa": " (DWA)"}
@@ -110,7 +115,7 @@ def run(cfg: BenchmarkConfig, log=print) -> dict:
                          scripted="" if cfg.policy == "trained" else cfg.policy, list_targets=cfg.list_targets)
     tcfg, dt, clusters = res["_config"], res["_env"].params.dt, res["_clusters"]
     rows = {name: summarize(res[name], dt, clusters[name]) for name in split.scenarios}
-    changed = {k: getattr(cfg, k) for k in ("sensors", "safety_source") if getattr(cfg, k)}
+    changed = changed_options(cfg)
     name = row_label(cfg.run_dir, cfg.policy, cfg.filter, changed)
     seeds = tcfg.num_seeds if cfg.policy == "trained" else 1
     units = (f"{seeds} training seeds x episodes" if seeds > 1 else

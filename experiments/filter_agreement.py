@@ -56,7 +56,6 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
     import numpy as np
 
     import otd3_jax.env as E
-    from otd3_jax.env import kinematics
     from otd3_jax.learner.config import env_kwargs, merge_overrides, validate
     from otd3_jax.learner.run import load_policy
 
@@ -73,8 +72,7 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
         def body(st, _):
             action = policy(p, st.obs)
             es = st.pipeline_state
-            executed = es.pending if env.params.realistic else action  # The twist this step executes (latency).
-            twist, _ = jax.vmap(lambda a: kinematics.execute(a, env.params))(executed)
+            twist, _ = jax.vmap(env.executed_twist)(es, action)  # The twist this step executes (latency).
             safe = jax.vmap(oracle.is_safe)(es, twist)
             nxt = env.step_batch(st, action)
             return nxt, (nxt.metrics["overrides"] > 0.5, safe)

@@ -231,8 +231,7 @@ class NavEnv(Env):
         # EXECUTE: the twist the wheels can really give (D1). Realistic sensors (D14): the action
         # chosen now is executed at the next step; this step executes the one chosen before. The
         # filter sits at the base and checks the twist when it is executed, with the newest scan.
-        executed = es.pending if p.realistic and sensors.LATENCY else action
-        body, wheels = kinematics.execute(executed, p)
+        body, wheels = self.executed_twist(es, action)
         overridden = unsafe_kept = jnp.zeros((), bool)
         if p.safety_filter:
             body, wheels, overridden, unsafe_kept = self._filter(es, body, wheels)
@@ -273,6 +272,12 @@ class NavEnv(Env):
                     timeout=timeout, done=collided | arrived | timeout, overridden=overridden,
                     unsafe_kept=unsafe_kept, k_noise=k_noise,
                     k_goal=k_goal, k_respawn=k_respawn)
+
+    def executed_twist(self, es: EnvState, action: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(body twist (3,), wheel speeds) the step executes for `action`, before the safety filter (D1):
+        realistic sensors' latency executes the action chosen at the step before (`es.pending`)."""
+        p = self.params
+        return kinematics.execute(es.pending if p.realistic and sensors.LATENCY else action, p)
 
     def _after_episode(self, adv: dict) -> EnvState:
         """AUTO-RESET (D3): new goal from here after arrival / time-out; respawn after a collision."""
