@@ -92,8 +92,8 @@ def test_distance_field_equals_dijkstra(env1, env_mid, scene1, goal, clearance):
 @pytest.mark.slow  # Default-suite budget (issue 17): a large field; -m slow runs it.
 def test_distance_field_open_arena_is_near_euclidean():
     env = make("eval-2", path_hint=True)
-    scene = env.reset(jax.random.PRNGKey(0)).pipeline_state.scene.replace(
-        circle_mask=jnp.zeros(2, bool))  # No discs: walls only.
+    scene = env.reset(jax.random.PRNGKey(0)).pipeline_state.scene
+    scene = scene.replace(circle_mask=jnp.zeros_like(scene.circle_mask))  # No discs: walls only.
     goal = np.array([2.0, 3.0])
     D = np.asarray(planner.distance_field(scene, jnp.asarray(goal), env.params))
     G = env.params.path_grid
