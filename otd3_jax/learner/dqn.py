@@ -50,8 +50,9 @@ def make_agent(cfg: TrainConfig, env) -> Agent:
         idx = jnp.where(jax.random.uniform(k_n, (n,)) < eps, rand, greedy)
         return table[idx], idx[:, None].astype(jnp.float32)
 
-    def update(ts, sample: Sampler, key):
-        """A Q update; the target follows by Polyak averaging, or copies every `target_update_every`."""
+    def update(ts, sample: Sampler, key, i=None):
+        """A Q update; the target follows by Polyak averaging, or copies every `target_update_every`
+        (`i`, the update's place in its step, unused: the copy is a cheap select)."""
         batch = sample(key)
         (loss, aux), g = jax.value_and_grad(dqn_loss, has_aux=True)(ts.params["q"], ts.target["q"], batch)
         upd, q_opt = q_tx.update(g, ts.opt["q"], ts.params["q"])

@@ -62,8 +62,13 @@ def make_agent(cfg: TrainConfig, env) -> Agent:
         a = jnp.where(warm, jax.random.uniform(k_r, mu.shape, minval=-1.0, maxval=1.0), noisy)
         return a, (jnp.concatenate([a, demo(obs)], axis=-1) if collect else a)
 
-    def update(ts, sample: Sampler, key):
-        """A critic update; the actor and the targets every `policy_delay` critic updates."""
+    def update(ts, sample: Sampler, key, i=None):
+        """A critic update; the actor and the targets every `policy_delay` critic updates.
+
+        `i` (the update's place in its step, `Agent.update`) decides when updates_per_step is a multiple
+        of policy_delay: each step then begins at a multiple, so (i + 1) % policy_delay == 0 is the
+        counter's own test, and stays one branch when seeds are vmapped (the counter's would run the
+        actor update at every critic update and discard half of them)."""
         k_b, k_n = jax.random.split(key)
         batch = sample(k_b)
         if collect:
@@ -86,7 +91,9 @@ def make_agent(cfg: TrainConfig, env) -> Agent:
         def skip(_):
             return ts.params["actor"], ts.opt["actor"], ts.target, jnp.float32(0.0), jnp.float32(0.0)
 
-        actor_p, a_opt, target, a_loss, did = jax.lax.cond(updates % lc.policy_delay == 0, delayed, skip, None)
+        static = i is not None and lc.updates_per_step % lc.policy_delay == 0
+        due = (i + 1) % lc.policy_delay == 0 if static else updates % lc.policy_delay == 0
+        actor_p, a_opt, target, a_loss, did = jax.lax.cond(due, delayed, skip, None)
         ts = ts.replace(params={"actor": actor_p, "critic": critic_p}, target=target,
                         opt={"actor": a_opt, "critic": c_opt}, updates=updates)
         m = dict(critic_loss=c_loss, actor_loss=a_loss * did, q=aux["q"], actor_count=did,

@@ -133,9 +133,10 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
     agent = AGENTS[cfg.algo](cfg, env)
     sample = make_sample(cfg, fns, mesh)
 
-    def update(ts: TrainState, key) -> tuple[TrainState, dict]:
-        """One gradient update of the agent on batches from ts.buffer."""
-        return agent.update(ts, functools.partial(sample, ts.buffer), key)
+    def update(ts: TrainState, key, i=None) -> tuple[TrainState, dict]:
+        """One gradient update of the agent on batches from ts.buffer; `i` its place among the
+        step's `updates_per_step` (`Agent.update`)."""
+        return agent.update(ts, functools.partial(sample, ts.buffer), key, i)
 
     init, chunk = make_chunk(cfg, env, agent, stages, fns, make_learn(cfg, update))
     evaluate = make_evaluate(cfg, eval_env, own_eval, agent.policy)
@@ -220,7 +221,9 @@ def make_learn(cfg: TrainConfig, update: Callable) -> Callable[[TrainState, jax.
     lc = cfg.learner
 
     def learn(ts: TrainState, key) -> tuple[TrainState, dict]:
-        ts, m = jax.lax.scan(update, ts, jax.random.split(key, lc.updates_per_step))
+        # The places 0..n-1 ride as a constant scan input: unbatched when seeds are vmapped (`Agent.update`).
+        xs = (jax.random.split(key, lc.updates_per_step), jnp.arange(lc.updates_per_step))
+        ts, m = jax.lax.scan(lambda t, x: update(t, *x), ts, xs)
         m = jax.tree.map(jnp.sum, m)
         m["loss_count"] = jnp.float32(lc.updates_per_step)
         return ts, m

@@ -21,8 +21,11 @@ class Agent(NamedTuple):
     init: Callable[[jax.Array], tuple[Params, Params, dict]]  # key -> (params, target, optimizer states)
     # (params, obs (N, D), key, env_steps ()) -> (env actions (N, A), stored actions (N, store_dim)).
     act: Callable[[Params, jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
-    # (TrainState, sample, key) -> (TrainState with new params, target, opt and updates, metrics): one
-    # gradient update; metrics critic_loss, actor_loss, q, actor_count, relabelled (all ()).
-    update: Callable[[Any, Sampler, jax.Array], tuple[Any, dict]]
+    # (TrainState, sample, key, i) -> (TrainState with new params, target, opt and updates, metrics): one
+    # gradient update; metrics critic_loss, actor_loss, q, actor_count, relabelled (all ()). i: () int32,
+    # the update's place among a step's updates_per_step, or None (alone). It is the same in every seed, so
+    # a schedule read from it stays a branch under vmap, where one read from ts.updates (batched) would
+    # turn lax.cond into a select that computes both sides.
+    update: Callable[[Any, Sampler, jax.Array, Any], tuple[Any, dict]]
     policy: Callable[[Params, jax.Array], jax.Array]  # (params, obs (..., D)) -> deterministic action (..., A)
     store_dim: int  # Width of the action the buffer stores: A (TD3; 2 A with the demonstrator's label) or 1 (DQN).
