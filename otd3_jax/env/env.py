@@ -424,6 +424,13 @@ class NavEnv(Env):
         """
         return self._filter(es, body, wheels)[:3]
 
+    def shielded_action(self, es: EnvState, action: jax.Array) -> jax.Array:
+        """`action` (action_size,) as the safety filter would pass it if executed now (no latency): itself
+        where the filter keeps its twist, else the action of the twist the filter executes instead (a
+        shielded demonstrator's label, `learner.demo_shield`)."""
+        body, _, overridden, _ = self._filter(es, *kinematics.execute(action, self.params))
+        return jnp.where(overridden, kinematics.body_twist_to_action(body, self.params), action)
+
     def _filter(self, es: EnvState, body: jax.Array, wheels: jax.Array
                 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
         """`safety_filter` and a fourth flag (): the policy's twist was unsafe, and kept as the best candidate.

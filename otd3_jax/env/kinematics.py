@@ -79,6 +79,14 @@ def action_to_body_twist(action: jax.Array, params: EnvParams) -> jax.Array:
     return jnp.stack([a[0] * params.v_max, jnp.zeros_like(a[0]), a[1] * params.omega_max])
 
 
+def body_twist_to_action(body: jax.Array, params: EnvParams) -> jax.Array:
+    """The action (action_size,) that commands body twist (3,): `action_to_body_twist`'s inverse for a
+    twist within the limits (diff-drive: its vy is dropped)."""
+    if params.action_mode == "omni":
+        return body / jnp.array([params.v_max, params.v_max, params.omega_max], jnp.float32)
+    return jnp.stack([body[0] / params.v_max, body[2] / params.omega_max])
+
+
 def execute(action: jax.Array, params: EnvParams) -> tuple[jax.Array, jax.Array]:
     """The body twist the robot really executes (D1): IK, wheel saturation, FK.
 

@@ -116,6 +116,11 @@ class LearnerConfig:
     # action: num_envs labels per env step, whatever the batch). Needs her.strategy=none (a relabelled
     # goal would outdate the stored label).
     demo_label: str = "update"
+    # Label with the demonstrator's action as the safety filter would pass it: where the env's filter
+    # (its own source, env.safety_source) would override the demonstrator's twist executed now, the
+    # label is the twist the filter executes instead (`NavEnv.shielded_action`), so the actor imitates
+    # a teacher that needs no override. Needs demo_label=collect and env.safety_filter=true.
+    demo_shield: bool = False
     # Not in the paper: CAPS's temporal smoothness term in the actor loss (`losses.temporal_smoothness`),
     # weight on mean ||mu(s) - mu(s')||^2 (0 = off). A TD3 algo.
     smooth_weight: float = 0.0
@@ -353,6 +358,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("learner.demo_label", L.demo_label == "update" or cfg.her.strategy == "none",
            f"'update' with her.strategy={cfg.her.strategy!r} (a relabelled goal outdates a stored label)",
            L.demo_label)
+    _check("learner.demo_shield", not L.demo_shield or (L.demo != "none" and L.demo_label == "collect"
+                                                         and cfg.env.safety_filter),
+           f"false unless learner.demo is set, learner.demo_label='collect' and env.safety_filter=true (got "
+           f"demo={L.demo!r}, demo_label={L.demo_label!r}, safety_filter={cfg.env.safety_filter})", L.demo_shield)
     _check("learner.prior_mix", 0.0 < L.prior_mix < 1.0, "in (0, 1)", L.prior_mix)
     _check("curriculum.first_fraction", 0.0 <= cfg.curriculum.first_fraction <= 1.0, "in [0, 1]",
            cfg.curriculum.first_fraction)

@@ -296,6 +296,10 @@ def make_chunk(cfg: TrainConfig, env, agent: Agent, stages: tuple, fns: GoalFns 
         # COLLECT
         key, k_act, k_learn = jax.random.split(ts.key, 3)
         action, stored = agent.act(ts.params, ts.env_state.obs, k_act, ts.env_steps)
+        if cfg.learner.demo_shield:  # The stored label [action | demo] as the filter would pass it.
+            a = env.action_size
+            shield = jax.vmap(env.shielded_action)(ts.env_state.pipeline_state, stored[:, a:])
+            stored = stored.at[:, a:].set(shield)
         nxt = otd3_jax.env.step_batch(env)(ts.env_state, action)
         next_obs = nxt.info.get("last_obs", nxt.obs)
         trunc = nxt.info.get("truncation", jnp.zeros_like(nxt.done))
