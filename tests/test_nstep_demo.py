@@ -191,6 +191,9 @@ def test_stored_demo_labels_give_the_actor_loss_of_labels_made_at_update_time():
     stored = actor_loss(pa, pc, {"obs": o, "demo": labels}, 1.0)[0]
     assert float(stored) == pytest.approx(float(now), rel=1e-6)
     for bad, word in [(["learner.demo_label=later"], "one of"),
-                      (["learner.demo_label=collect", "her.strategy=final"], "relabelled goal")]:
+                      (["learner.demo_label=collect", "her.strategy=final"], "relabelled goal"),
+                      ([*COLLECT, "learner.demo_shield=true", "env.safety_filter=false"], "safety_filter=False"),
+                      (["learner.demo=hint", "env.path_hint=true", "her.strategy=none", "learner.demo_shield=true"],
+                       "demo_label='update'")]:
         with pytest.raises(ValueError, match=word):
             parse_overrides(bad)

@@ -478,3 +478,24 @@ def test_step_batch_equals_vmapped_step_with_scan_filter_and_realistic_sensors(r
         ends += int(np.sum(ref.done))
         st = ref
     assert ends >= n
+
+
+def test_shielded_action_is_the_filters_twist_as_an_action(scan_env, scan_start):
+    """`NavEnv.shielded_action` (learner.demo_shield's labels): an action the filter keeps comes back
+    unchanged; one driving into a wall 0.3 m ahead comes back as the twist the filter executes instead,
+    and that action, filtered again, is kept."""
+    p = scan_env.params
+    es = jax.tree.map(lambda x: x[0], scan_start.pipeline_state)
+    es = es.replace(scene=bare_scene(p), peds=es.peds.replace(mask=jnp.zeros_like(es.peds.mask)))
+    near = rescanned(scan_env, es.replace(pose=jnp.array([0.55, 4.0, np.pi], jnp.float32)))  # Facing the wall.
+    free = rescanned(scan_env, es.replace(pose=jnp.array([4.0, 4.0, 0.0], jnp.float32)))
+    ahead = jnp.array([1.0, 0.0, 0.0], jnp.float32)
+    shield = jax.jit(scan_env.shielded_action)
+    np.testing.assert_array_equal(shield(free, ahead), ahead)
+    safe = shield(near, ahead)
+    assert not np.allclose(safe, ahead) and np.all(np.abs(np.asarray(safe)) <= 1.0 + 1e-6)
+    body, wheels = kinematics.execute(safe, p)
+    assert not bool(scan_env.safety_filter(near, body, wheels)[2])  # Not overridden again.
+    np.testing.assert_allclose(shield(near, safe), safe, atol=1e-6)
+    np.testing.assert_allclose(kinematics.body_twist_to_action(kinematics.execute(ahead * 0.5, p)[0], p),
+                               ahead * 0.5, atol=1e-6)
