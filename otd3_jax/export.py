@@ -70,6 +70,10 @@ def observation_entries(p: EnvParams) -> list[dict]:
         add("hint_cos_bearing", "1", 1.0, "cos of the path hint's waypoint bearing in the robot frame")
         add("hint_sin_bearing", "1", 1.0, "sin of the path hint's waypoint bearing in the robot frame")
         add("hint_path_length", "m", pos, "path cost left to the goal along the hint's field")
+    if p.observe_pending:
+        for i, name in enumerate(["vx", "vy", "omega"] if p.action_mode == "omni" else ["v", "omega"]):
+            add(f"pending_{name}", "1", 1.0, f"action {i} commanded at the last step (in [-1, 1]), which the base "
+                "executes at this one")
     add("goal_x", "m", pos, "goal x in the world frame")
     add("goal_y", "m", pos, "goal y in the world frame")
     add("goal_distance", "m", pos, "straight-line distance to the goal")
@@ -117,7 +121,7 @@ def metadata(cfg: config.TrainConfig, hidden: list[int], source: dict) -> dict:
             "layout": {"position": _slice(lay.position), "velocity": _slice(lay.velocity), "omega": lay.omega,
                        "heading": _slice(lay.heading), "wheels": _slice(lay.wheels), "collision": lay.collision,
                        "lidar": _slice(lay.lidar), "lidar_history": _slice(lay.lidar_history),
-                       "guide": _slice(lay.guide), "goal_block": _slice(lay.goal_block)},
+                       "guide": _slice(lay.guide), "pending": _slice(lay.pending), "goal_block": _slice(lay.goal_block)},
             "scales": {"position": observation.POS_SCALE, "velocity": p.v_max, "omega": p.omega_max,
                        "wheels": kinematics.wheel_limit(p), "lidar": p.max_range},
             "lidar": {"num_beams": p.num_beams, "bins": p.obs_bins, "pooling": "min" if p.obs_bins else "none",

@@ -146,7 +146,7 @@ class Policy:
         return r.reshape(*r.shape[:-1], bins, lid["num_beams"] // bins).min(-1)
 
     def observation(self, *, position, heading, velocity, omega, wheels, ranges, goal, collided: bool = False,
-                    history=None, waypoint=None, path_length=None) -> np.ndarray:
+                    history=None, waypoint=None, path_length=None, pending=None) -> np.ndarray:
         """One observation (D,) float32 in the layout the policy was trained on.
 
         Args (SI units, one frame `world` for position, velocity, goal and waypoint, e.g. map or odom):
@@ -155,7 +155,9 @@ class Policy:
           ranges: (num_beams,) raw scan in metres (see `pool`); goal: (2,) m;
           collided: the env's collision flag (0 on a robot that is still driving);
           history: (lidar_history, L) previous *pooled* scans in metres, newest first (lidar_history > 0);
-          waypoint: (2,) m and path_length: m, the path hint's aim and path cost left (path_hint only).
+          waypoint: (2,) m and path_length: m, the path hint's aim and path cost left (path_hint only);
+          pending: (action_size,) the action commanded at the last step, which the base executes now
+            (observe_pending only; zero right after a reset).
         """
         meta, lay = self.metadata, self.layout
         sc = meta["observation"]["scales"]
@@ -180,6 +182,12 @@ class Policy:
                 raise ValueError("this policy observes a path hint: pass waypoint=(x, y) and path_length=m "
                                  "(docs/deploy.md, 'Path hint')")
             parts.append([*bearing(*waypoint), path_length / sc["position"]])
+        pend = lay.get("pending", [0, 0])
+        if pend[1] > pend[0]:
+            if pending is None:
+                raise ValueError("this policy observes the pending action: pass pending=the action commanded at "
+                                 "the last step (docs/deploy.md)")
+            parts.append(list(np.clip(np.asarray(pending, np.float64).reshape(-1), -1.0, 1.0)))
         gx, gy = (float(v) for v in goal)
         parts.append([gx / sc["position"], gy / sc["position"], np.hypot(gx - x, gy - y) / sc["position"],
                       *bearing(gx, gy)])

@@ -382,3 +382,40 @@ if __name__ == "__main__":
     obs = make_rollout()[0]
     np.savez_compressed(OBS_FILE, obs=obs)
     print(f"{OBS_FILE}: {obs.shape} {obs.dtype}")
+
+
+@pytest.mark.slow  # Default-suite budget: a realistic env's reset and step compiled; -m slow runs it.
+def test_runtime_observes_the_pending_action(tmp_path):
+    """env.observe_pending=true (realistic sensors): the env's observation holds the action commanded at
+    the last step, and `Policy.observation(pending=...)` builds the same vector; the exported actor on
+    it equals the JAX actor; without `pending` the runtime refuses with a clear error."""
+    cfg = policy_config(os.path.join(PRETRAINED, "otd3-field"))
+    cfg = C.validate(C.merge_overrides(cfg, ["num_seeds=1", "env.observe_pending=true", "env.sensor_randomize=false"]))
+    env = E.make("eval-2", share_with=("eval-2",), **C.env_kwargs(cfg))
+    lay = env.layout
+    assert lay.pending.stop - lay.pending.start == 3 and lay.goal_block.start == lay.pending.stop
+    actor = Actor(tuple(cfg.learner.hidden), 3)
+    params = {"actor": actor.init(jax.random.PRNGKey(0), jnp.zeros((1, lay.size)))}
+    run = tmp_path / "run"
+    save_policy(str(run), params, cfg)
+    acts = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (4, 3)), jnp.float32)
+    st = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(2), 4))
+    st = jax.jit(env.step_batch)(st, acts)
+    es = jax.device_get(st.pipeline_state)
+    np.testing.assert_array_equal(np.asarray(st.obs)[:, lay.pending], np.asarray(acts))
+    ex = export.load(str(run), 0)
+    export.write_numpy(ex, str(tmp_path / "p.npz"))
+    pol = _runtime(str(tmp_path)).Policy.load(str(tmp_path / "p.npz"))
+    aim, length = jax.device_get(jax.vmap(lambda s: planner.waypoint(s.path_field, s.scene, s.pose[:2], s.goal,
+                                                                    env.params))(st.pipeline_state))
+    hist = np.asarray(es.lidar_hist)
+    for i in range(4):
+        kw = dict(position=es.pose[i, :2], heading=es.pose[i, 2], velocity=es.twist[i, :2], omega=es.twist[i, 2],
+                  wheels=es.wheel_speeds[i], ranges=es.lidar[i], goal=es.goal[i], collided=bool(es.collided[i]),
+                  history=hist[i], waypoint=aim[i], path_length=length[i])
+        built = pol.observation(**kw, pending=es.pending[i])
+        np.testing.assert_allclose(built, np.asarray(st.obs)[i], rtol=0, atol=TOL)
+        np.testing.assert_allclose(pol(built), np.asarray(actor.apply(params["actor"], jnp.asarray(built))),
+                                   rtol=0, atol=TOL)
+        with pytest.raises(ValueError, match="pending action"):
+            pol.observation(**kw)

@@ -499,3 +499,23 @@ def test_shielded_action_is_the_filters_twist_as_an_action(scan_env, scan_start)
     np.testing.assert_allclose(shield(near, safe), safe, atol=1e-6)
     np.testing.assert_allclose(kinematics.body_twist_to_action(kinematics.execute(ahead * 0.5, p)[0], p),
                                ahead * 0.5, atol=1e-6)
+
+
+def test_observed_pending_action_layout_and_refusal():
+    """env.observe_pending: the action executed at the next step sits before the goal block (clipped to
+    [-1, 1]), the rest of the observation unchanged; refused with ideal sensors, where nothing is pending."""
+    from otd3_jax.env import observation as O
+
+    base = EnvParams(sensors="realistic", path_hint=True, lidar_history=2)
+    p = dataclasses.replace(base, observe_pending=True)
+    lay0, lay = O.ObsLayout.of(base), O.ObsLayout.of(p)
+    assert lay.size == lay0.size + 3 and lay.pending == slice(lay0.goal_block.start, lay0.goal_block.start + 3)
+    args = (jnp.array([1.0, 2.0, 0.3]), jnp.array([0.1, 0.0, 0.2]), jnp.zeros(3), jnp.zeros((), bool),
+            jnp.full(p.num_beams, 2.0), jnp.array([5.0, 5.0]))
+    hist, guide = jnp.ones((2, 40)), jnp.array([1.0, 0.0, 0.3])
+    o0 = O.observe(*args, base, hist, guide)
+    o = O.observe(*args, p, hist, guide, jnp.array([0.5, -2.0, 0.1]))
+    np.testing.assert_array_equal(o[lay.pending], np.float32([0.5, -1.0, 0.1]))
+    np.testing.assert_array_equal(np.delete(np.asarray(o), np.arange(lay.pending.start, lay.pending.stop)), o0)
+    with pytest.raises(ValueError, match="observe_pending=True needs sensors='realistic'"):
+        EnvParams(observe_pending=True)

@@ -487,7 +487,7 @@ class NavEnv(Env):
         if self.params.path_hint and guide is None:
             guide = observation.guide_features(es.pose, *self._guide(es, es.pose))
         return observation.observe(es.pose, es.twist, es.wheel_speeds, es.collided, es.lidar, es.goal, self.params,
-                                   es.lidar_hist, guide)
+                                   es.lidar_hist, guide, es.pending)
 
     # ------------------------------------------------------------------ relabelling API (for HER)
     def achieved_goal(self, obs: jax.Array) -> jax.Array:

@@ -12,14 +12,16 @@ Layout of the flat float32 vector (L = obs_bins, or num_beams when obs_bins = 0)
 | [10]           | collision flag                                       | 0 / 1            |
 | [11:11+L]      | lidar, min-pooled into L sectors                     | / max_range      |
 | [11+L:11+M]    | the H = lidar_history previous scans, newest first   | / max_range      |
-| [11+M:11+N]    | path hint (path_hint only): cos, sin of the waypoint | -                |
+| [11+M:11+K]    | path hint (path_hint only): cos, sin of the waypoint | -                |
 |                | bearing in the robot frame, path length left         | / POS_SCALE      |
+| [11+K:11+N]    | the pending action (observe_pending only): the one   | action units     |
+|                | commanded at the last step, executed at this one     |                  |
 | [11+N:13+N]    | goal x, y (world)                                    | / POS_SCALE      |
 | [13+N]         | goal distance                                        | / POS_SCALE      |
 | [14+N:16+N]    | cos e, sin e: goal bearing in the robot frame        | -                |
 
-with M = (1 + H) * L (H = 0 by default: the paper's eq. 19, nothing in between) and N = M + 3 with
-the path hint (`planner`), else N = M.
+with M = (1 + H) * L (H = 0 by default: the paper's eq. 19, nothing in between), K = M + 3 with
+the path hint (`planner`), else K = M, and N = K + action_size with observe_pending, else N = K.
 
 The goal block is last; `relabel` replaces it for a substitute goal and `relabel_reward` recomputes
 the reward from the observation alone (everything D4 needs is in it).
@@ -48,10 +50,12 @@ class ObsLayout:
     lidar_size: int
     history: int = 0
     guided: bool = False
+    pending_size: int = 0  # action_size with observe_pending, else 0.
 
     @classmethod
     def of(cls, params: EnvParams) -> "ObsLayout":
-        return cls(params.lidar_obs_size, params.lidar_history, params.path_hint)
+        return cls(params.lidar_obs_size, params.lidar_history, params.path_hint,
+                   params.action_size if params.observe_pending else 0)
 
     position = slice(0, 2)
     velocity = slice(2, 4)
@@ -74,8 +78,13 @@ class ObsLayout:
         return slice(start, start + (GUIDE_SIZE if self.guided else 0))
 
     @property
-    def goal_block(self) -> slice:
+    def pending(self) -> slice:
         start = self.guide.stop
+        return slice(start, start + self.pending_size)
+
+    @property
+    def goal_block(self) -> slice:
+        start = self.pending.stop
         return slice(start, start + GOAL_SIZE)
 
     @property
@@ -116,7 +125,8 @@ def pooled(ranges: jax.Array, params: EnvParams) -> jax.Array:
     return lidar.pool_sectors(ranges, params.obs_bins) if params.obs_bins else ranges
 
 
-def observe(pose, twist, wheels, collided, ranges, goal, params: EnvParams, history=None, guide=None) -> jax.Array:
+def observe(pose, twist, wheels, collided, ranges, goal, params: EnvParams, history=None, guide=None,
+            pending=None) -> jax.Array:
     """Build the observation (layout above) from one copy's quantities.
 
     Args:
@@ -124,6 +134,7 @@ def observe(pose, twist, wheels, collided, ranges, goal, params: EnvParams, hist
       ranges: (num_beams,) raw lidar; goal: (2,);
       history: (lidar_history, L) previous pooled scans in metres (needed when lidar_history > 0).
       guide: (3,) `guide_features` (needed with path_hint).
+      pending: (action_size,) the action executed at the next step (needed with observe_pending).
     Returns:
       (ObsLayout.size,) float32.
     """
@@ -139,6 +150,7 @@ def observe(pose, twist, wheels, collided, ranges, goal, params: EnvParams, hist
         collided.astype(jnp.float32)[None],
         beams / params.max_range,
         *([guide] if params.path_hint else []),
+        *([jnp.clip(pending, -1.0, 1.0)] if params.observe_pending else []),
         goal_features(pose, goal),
     ]).astype(jnp.float32)
 
@@ -149,7 +161,8 @@ def egocentric(obs: jax.Array, layout: ObsLayout) -> jax.Array:
     Not in the paper (its eq. 19 observes the world position and heading): a network that sees only
     this cannot tell where in the arena it is, so what it learns in one layout carries over to the
     next. Kept, in order: the velocity rotated into the robot frame (2), omega, wheel speeds, the
-    collision flag, the lidar (and history), the path hint, goal distance, cos e, sin e. Dropped:
+    collision flag, the lidar (and history), the path hint, the pending action, goal distance, cos e,
+    sin e. Dropped:
     position, heading, goal x, y.
     """
     h, v, g = layout.heading.start, layout.velocity.start, layout.goal_block.start

@@ -82,6 +82,10 @@ class EnvParams:
     # realistic only: each respawn draws every noise level uniformly in [0, 2 x nominal] (data, one
     # program), so that a policy trains over a range of sensors.
     sensor_randomize: bool = False
+    # Realistic sensors: also observe the action commanded at the last step, which the base executes at
+    # this one (`EnvState.pending`; a robot knows what it sent). Without it the latency hides from the
+    # learner which action a step's outcome belongs to.
+    observe_pending: bool = False
     # Path hint (not in the paper; see `planner`): observe, and be rewarded along, the direction of a
     # free path to the goal from a geodesic distance field over a path_grid x path_grid grid of the
     # static map, looking up to path_lookahead cells ahead. Goal-dependent: rules out HER.
@@ -156,6 +160,9 @@ class EnvParams:
             raise ValueError(f"EnvParams.sensors={self.sensors!r}: must be one of {SENSOR_MODELS}")
         if self.sensor_randomize and self.sensors != "realistic":
             raise ValueError(f"EnvParams.sensor_randomize=True needs sensors='realistic' (got {self.sensors!r})")
+        if self.observe_pending and self.sensors != "realistic":
+            raise ValueError(f"EnvParams.observe_pending=True needs sensors='realistic' (got {self.sensors!r}): "
+                             "with ideal sensors no action is pending")
         if self.safety_horizon > 1 and self.safety_fallback != "evade":
             raise ValueError(f"EnvParams.safety_horizon={self.safety_horizon} needs safety_fallback='evade' "
                              f"(got {self.safety_fallback!r}); 'stop' checks the next pose only")
