@@ -359,10 +359,11 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("learner.demo_label", L.demo_label == "update" or cfg.her.strategy == "none",
            f"'update' with her.strategy={cfg.her.strategy!r} (a relabelled goal outdates a stored label)",
            L.demo_label)
-    _check("learner.demo_shield", not L.demo_shield or (L.demo != "none" and L.demo_label == "collect"
-                                                         and cfg.env.safety_filter),
-           f"false unless learner.demo is set, learner.demo_label='collect' and env.safety_filter=true (got "
-           f"demo={L.demo!r}, demo_label={L.demo_label!r}, safety_filter={cfg.env.safety_filter})", L.demo_shield)
+    # The filter it needs is checked when training starts (`train.make_trainer`): a policy trained with
+    # it may still be evaluated with the filter off.
+    _check("learner.demo_shield", not L.demo_shield or (L.demo != "none" and L.demo_label == "collect"),
+           f"false unless learner.demo is set and learner.demo_label='collect' (got demo={L.demo!r}, "
+           f"demo_label={L.demo_label!r})", L.demo_shield)
     _check("learner.prior_mix", 0.0 < L.prior_mix < 1.0, "in (0, 1)", L.prior_mix)
     _check("curriculum.first_fraction", 0.0 <= cfg.curriculum.first_fraction <= 1.0, "in [0, 1]",
            cfg.curriculum.first_fraction)

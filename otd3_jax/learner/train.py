@@ -120,6 +120,9 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
     the config's scenarios); the curriculum and hindsight relabelling need ours.
     """
     cfg = validate(cfg)
+    if cfg.learner.demo_shield and not cfg.env.safety_filter:
+        raise ValueError("learner.demo_shield=True needs env.safety_filter=true to train (the labels pass through "
+                         "the env's filter; got env.safety_filter=False)")
     ndev = 1 if mesh is None else mesh.devices.size
     if cfg.num_envs % ndev or cfg.learner.batch_size % ndev:
         raise ValueError(f"num_envs={cfg.num_envs} and learner.batch_size={cfg.learner.batch_size} must be "
