@@ -87,10 +87,6 @@ def test_bad_n_step_and_demo_values_are_refused_before_compiling():
                       (["learner.demo_weight=-1"], "demo_weight"), (["learner.demo_decay=2"], "demo_decay")]:
         with pytest.raises(ValueError, match=word):
             parse_overrides(bad)
-    # Shielded labels need the filter to train, not to evaluate (a policy may run with the filter off).
-    off = tiny(*COLLECT, "learner.demo_shield=true", "env.safety_filter=false")
-    with pytest.raises(ValueError, match="needs env.safety_filter=true to train"):
-        T.make_trainer(off)
 
 
 @pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
@@ -200,3 +196,7 @@ def test_stored_demo_labels_give_the_actor_loss_of_labels_made_at_update_time():
                        "demo_label='update'")]:
         with pytest.raises(ValueError, match=word):
             parse_overrides(bad)
+    # Shielded labels need the filter to train, not to evaluate (a policy may run with the filter off).
+    off = tiny(*COLLECT, "learner.demo_shield=true", "env.safety_filter=false")
+    with pytest.raises(ValueError, match="needs env.safety_filter=true to train"):
+        T.make_trainer(off)
