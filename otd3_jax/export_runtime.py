@@ -302,20 +302,27 @@ class ScanFilter:
         # Exports written before segment motion (2026-12-18) predict with range rates only.
         self.motion_model = sf.get("motion", "rate")
         self.seg = sf.get("segment", {})
+        self.despike = bool(sf.get("despike", False))  # Exports before 2026-12-18's despike: none.
+        self.jump0 = float(self.seg.get("jump", 0.1))
+
+    def bridged(self, ranges) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ranges with single-beam outliers bridged, returns, bridged) (`safety.bridged`)."""
+        hit = (ranges < self.rmax) & (ranges >= self.radius)
+        rl, rr, hl, hr = np.roll(ranges, 1), np.roll(ranges, -1), np.roll(hit, 1), np.roll(hit, -1)
+        mid = 0.5 * (rl + rr)
+        jump = self.jump0 + 3.0 * np.sqrt(2.0) * (self.noise_std + self.noise_rel * mid)
+        out = hl & hr & (np.abs(rl - rr) <= jump) & (~hit | (np.abs(ranges - mid) > jump))
+        return np.where(out, mid, ranges), hit, out
 
     def _segments(self, ranges, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(segment per beam (N,), MAX_SEGMENTS where none; centroid x, y (K,); candidate (K,)) (`safety.segments`)."""
         g, k = self.seg, int(self.seg["max_segments"])
-        hit = (ranges < self.rmax) & (ranges >= self.radius)
 
         def jump(r):
             return g["jump"] + 3.0 * np.sqrt(2.0) * (self.noise_std + self.noise_rel * r)
 
-        rl, rr, hl, hr = np.roll(ranges, 1), np.roll(ranges, -1), np.roll(hit, 1), np.roll(hit, -1)
-        mid = 0.5 * (rl + rr)
-        bridged = hl & hr & (np.abs(rl - rr) <= jump(mid)) & (~hit | (np.abs(ranges - mid) > jump(mid)))
-        r = np.where(bridged, mid, ranges)
-        member = hit | bridged
+        r, hit, over = self.bridged(ranges)
+        member = hit | over
         r_left, m_left = np.roll(r, 1), np.roll(member, 1)
         start = member & (~m_left | (np.abs(r - r_left) > jump(np.minimum(r, r_left))))
         starts = np.cumsum(start)
@@ -392,6 +399,8 @@ class ScanFilter:
 
     def clearance(self, ranges, prev, pose, prev_pose, bodies) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(free, steps clear, clearance), each (C,), for body twists (C, 3) (`safety.scan_clearance`)."""
+        if self.despike:
+            ranges, prev = self.bridged(ranges)[0], self.bridged(prev)[0]
         twist = bodies.T
         poses = [integrate(np.broadcast_to(pose[:, None], twist.shape), twist, self.dt)]
         for _ in range(1, self.horizon):

@@ -519,3 +519,27 @@ def test_observed_pending_action_layout_and_refusal():
     np.testing.assert_array_equal(np.delete(np.asarray(o), np.arange(lay.pending.start, lay.pending.stop)), o0)
     with pytest.raises(ValueError, match="observe_pending=True needs sensors='realistic'"):
         EnvParams(observe_pending=True)
+
+
+def test_single_beam_outliers_are_bridged_before_the_scan_filter_reads_them():
+    """`safety.bridged` (realistic sensors, env.scan_despike): a spurious short return or a dropped beam
+    between two agreeing neighbours reads their mean; a three-beam object and a scan's edges stay. A
+    spurious return 0.3 m ahead of a standing robot makes the filter stop a forward twist only
+    without the bridging."""
+    p = EnvParams(sensors="realistic", **SCAN)
+    r = np.full(p.num_beams, 2.0, np.float32)
+    r[10], r[20] = 0.3, p.max_range  # Spurious short return; dropped beam.
+    r[30:33] = 1.0  # A thin object: three beams.
+    out, hit, over = (np.asarray(x) for x in safety.bridged(jnp.asarray(r), p))
+    np.testing.assert_allclose(out[[10, 20]], 2.0)
+    np.testing.assert_array_equal(out[30:33], 1.0)
+    assert over.sum() == 2 and not hit[20]
+    ahead = np.full(p.num_beams, 2.0, np.float32)
+    ahead[0] = 0.3  # Beam 0 points along the robot's +x axis.
+    pose = jnp.array([4.0, 4.0, 0.0])
+    body = jnp.array([0.5, 0.0, 0.0])
+    for despike, stopped in [(True, False), (False, True)]:
+        q = dataclasses.replace(p, scan_despike=despike)
+        scan = jnp.asarray(ahead)
+        _, _, overridden, _ = safety.scan_filter(scan, scan, pose, pose, body, wheels_of(body, q), q)
+        assert bool(overridden) == stopped, despike

@@ -204,6 +204,20 @@ def scan_motion(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, prev
     return jnp.repeat(rate, per_beam), confirmed
 
 
+def bridged(ranges: jax.Array, params: EnvParams) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(ranges with single-beam outliers bridged, returns (num_beams,) bool, bridged (num_beams,) bool) of a
+    scan (num_beams,): a beam whose two neighbours agree with each other (within SEG_JUMP + 3 sigma of
+    two readings' difference) but not with it (a spurious short return, a dropped beam, a self-hit)
+    reads their mean. Nothing here is one beam wide (a walker at 3.5 m covers 8 beams), so a real
+    return is not bridged away; two outliers side by side stay."""
+    hit = (ranges < params.max_range) & (ranges >= params.robot_radius)
+    rl, rr, hl, hr = jnp.roll(ranges, 1), jnp.roll(ranges, -1), jnp.roll(hit, 1), jnp.roll(hit, -1)
+    mid = 0.5 * (rl + rr)
+    jump = SEG_JUMP + 3.0 * np.sqrt(2.0) * range_noise(mid, params)
+    out = hl & hr & (jnp.abs(rl - rr) <= jump) & (~hit | (jnp.abs(ranges - mid) > jump))
+    return jnp.where(out, mid, ranges), hit, out
+
+
 def segments(ranges: jax.Array, pose: jax.Array, params: EnvParams
              ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """A scan (num_beams,) at odometry pose (3,) cut into segments: (segment of each beam (num_beams,)
@@ -217,16 +231,12 @@ def segments(ranges: jax.Array, pose: jax.Array, params: EnvParams
     occluding walker or seen at grazing incidence borders one; a walker in front of a wall does not).
     """
     n, rmax, k = params.num_beams, params.max_range, MAX_SEGMENTS
-    hit = (ranges < rmax) & (ranges >= params.robot_radius)
 
     def jump(r):
         return SEG_JUMP + 3.0 * np.sqrt(2.0) * range_noise(r, params)
 
-    rl, rr, hl, hr = jnp.roll(ranges, 1), jnp.roll(ranges, -1), jnp.roll(hit, 1), jnp.roll(hit, -1)
-    mid = 0.5 * (rl + rr)
-    bridged = hl & hr & (jnp.abs(rl - rr) <= jump(mid)) & (~hit | (jnp.abs(ranges - mid) > jump(mid)))
-    r = jnp.where(bridged, mid, ranges)
-    member = hit | bridged
+    r, hit, over = bridged(ranges, params)
+    member = hit | over
     r_left, m_left = jnp.roll(r, 1), jnp.roll(member, 1)
     start = member & (~m_left | (jnp.abs(r - r_left) > jump(jnp.minimum(r, r_left))))
     starts = jnp.cumsum(start.astype(jnp.int32))
@@ -298,6 +308,8 @@ def scan_clearance(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, p
       action also from where they are now; "stop": now only); clearance: the smallest over the horizon.
     """
     p = params
+    if p.realistic and p.scan_despike:  # Single-beam outliers bridged before anything reads the scans.
+        ranges, prev_ranges = bridged(ranges, p)[0], bridged(prev_ranges, p)[0]
     need = p.robot_radius + p.safety_margin
     first, px, py = predicted_poses(pose, bodies, p)
     rate, confirmed = scan_motion(ranges, prev_ranges, pose, prev_pose, p)

@@ -82,6 +82,9 @@ class EnvParams:
     # realistic only: each respawn draws every noise level uniformly in [0, 2 x nominal] (data, one
     # program), so that a policy trains over a range of sensors.
     sensor_randomize: bool = False
+    # Realistic sensors: the scan filter bridges single-beam outliers of both scans first
+    # (`safety.bridged`: spurious returns, dropped beams), the term that cost it most (docs/experiments.md).
+    scan_despike: bool = True
     # Realistic sensors: also observe the action commanded at the last step, which the base executes at
     # this one (`EnvState.pending`; a robot knows what it sent). Without it the latency hides from the
     # learner which action a step's outcome belongs to.
