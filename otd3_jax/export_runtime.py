@@ -303,14 +303,13 @@ class ScanFilter:
         self.motion_model = sf.get("motion", "rate")
         self.seg = sf.get("segment", {})
         self.despike = bool(sf.get("despike", False))  # Exports before 2026-12-18's despike: none.
-        self.jump0 = float(self.seg.get("jump", 0.1))
 
     def bridged(self, ranges) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(ranges with single-beam outliers bridged, returns, bridged) (`safety.bridged`)."""
         hit = (ranges < self.rmax) & (ranges >= self.radius)
         rl, rr, hl, hr = np.roll(ranges, 1), np.roll(ranges, -1), np.roll(hit, 1), np.roll(hit, -1)
         mid = 0.5 * (rl + rr)
-        jump = self.jump0 + 3.0 * np.sqrt(2.0) * (self.noise_std + self.noise_rel * mid)
+        jump = self.seg["jump"] + 3.0 * np.sqrt(2.0) * (self.noise_std + self.noise_rel * mid)
         out = hl & hr & (np.abs(rl - rr) <= jump) & (~hit | (np.abs(ranges - mid) > jump))
         return np.where(out, mid, ranges), hit, out
 

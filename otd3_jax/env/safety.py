@@ -308,7 +308,7 @@ def scan_clearance(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, p
       action also from where they are now; "stop": now only); clearance: the smallest over the horizon.
     """
     p = params
-    if p.realistic and p.scan_despike:  # Single-beam outliers bridged before anything reads the scans.
+    if p.despikes_scans:  # Single-beam outliers bridged before anything reads the scans.
         ranges, prev_ranges = bridged(ranges, p)[0], bridged(prev_ranges, p)[0]
     need = p.robot_radius + p.safety_margin
     first, px, py = predicted_poses(pose, bodies, p)

@@ -191,6 +191,11 @@ class EnvParams:
         return self.sensors == "realistic"
 
     @property
+    def despikes_scans(self) -> bool:
+        """Whether the scan filter bridges single-beam outliers first (scan_despike, realistic sensors only)."""
+        return self.realistic and self.scan_despike
+
+    @property
     def action_size(self) -> int:
         return 3 if self.action_mode == "omni" else 2
 
