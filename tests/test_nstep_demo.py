@@ -193,10 +193,53 @@ def test_stored_demo_labels_give_the_actor_loss_of_labels_made_at_update_time():
     for bad, word in [(["learner.demo_label=later"], "one of"),
                       (["learner.demo_label=collect", "her.strategy=final"], "relabelled goal"),
                       (["learner.demo=hint", "env.path_hint=true", "her.strategy=none", "learner.demo_shield=true"],
-                       "demo_label='update'")]:
+                       "demo_label='update'"),
+                      ([*COLLECT, "learner.demo_skip_unsafe=true", "learner.demo_shield=true"], "demo_shield=True"),
+                      (["learner.demo_skip_unsafe=true"], "demo='none'")]:
         with pytest.raises(ValueError, match=word):
             parse_overrides(bad)
     # Shielded labels need the filter to train, not to evaluate (a policy may run with the filter off).
-    off = tiny(*COLLECT, "learner.demo_shield=true", "env.safety_filter=false")
-    with pytest.raises(ValueError, match="needs env.safety_filter=true to train"):
-        T.make_trainer(off)
+    for name in ("demo_shield", "demo_skip_unsafe"):
+        off = tiny(*COLLECT, f"learner.{name}=true", "env.safety_filter=false")
+        with pytest.raises(ValueError, match=f"{name}=True needs env.safety_filter=true to train"):
+            T.make_trainer(off)
+
+
+def test_labels_the_filter_would_override_get_no_imitation_term():
+    """learner.demo_skip_unsafe: batch["demo_keep"] drops the imitation term on its False rows: all True is
+    the plain loss, all False the weight-0 loss, and a mix sums the kept rows' squared distances only."""
+    from otd3_jax.learner import networks
+
+    A, D = 3, 10
+    o = jax.random.uniform(jax.random.PRNGKey(0), (8, D), minval=-1.0, maxval=1.0)
+    labels = jax.random.uniform(jax.random.PRNGKey(3), (8, A), minval=-1.0, maxval=1.0)
+    actor, critic = networks.Actor((16, 16), A), networks.TwinCritic((16, 16))
+    pa, pc = actor.init(jax.random.PRNGKey(1), o), critic.init(jax.random.PRNGKey(2), o, jnp.zeros((8, A)))
+    _, actor_loss = L.make_td3_losses(actor, critic, 0.99, 0.2, 0.5, lambda x: labels)
+    batch = {"obs": o, "demo": labels}
+    loss = lambda keep, w=1.0: float(actor_loss(pa, pc, {**batch, "demo_keep": keep}, w)[0])
+    plain, none = float(actor_loss(pa, pc, batch, 1.0)[0]), float(actor_loss(pa, pc, batch, 0.0)[0])
+    assert loss(jnp.ones(8, bool)) == pytest.approx(plain, rel=1e-6)
+    assert loss(jnp.zeros(8, bool)) == pytest.approx(none, rel=1e-6) and none != pytest.approx(plain)
+    keep = jnp.arange(8) % 2 == 0
+    sq = jnp.sum((actor.apply(pa, o) - labels) ** 2, -1)
+    assert loss(keep) == pytest.approx(none + float(jnp.sum(jnp.where(keep, sq, 0.0))) / 8, rel=1e-5)
+
+
+@pytest.mark.slow  # A training program of its own (scan filter, collected DWA labels).
+def test_skip_unsafe_stores_whether_the_filter_keeps_each_label():
+    """learner.demo_skip_unsafe: each stored transition holds [action | label | keep], keep 1 where the env's
+    filter keeps the label's twist and 0 where it overrides it (both occur among pedestrians)."""
+    from otd3_jax.learner import train as T
+    from tests.test_learner_train import _filled, tiny
+
+    tr = T.make_trainer(tiny(*COLLECT, "learner.demo_skip_unsafe=true", "learning_starts=100000",
+                             "env.safety_source=scan", "scenario=train-crowded"))
+    ts = _filled(tr, 1)
+    v = B.view(ts.buffer)
+    written = np.asarray(v["episode"]) >= 0
+    A = tr.env.action_size
+    assert v["action"].shape[-1] == 2 * A + 1
+    keep = np.asarray(v["action"])[written][:, 2 * A]
+    assert set(np.unique(keep)) <= {0.0, 1.0}
+    assert 0 < keep.sum() < keep.size  # Labels kept, and some the filter would override.

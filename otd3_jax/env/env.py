@@ -424,12 +424,13 @@ class NavEnv(Env):
         """
         return self._filter(es, body, wheels)[:3]
 
-    def shielded_action(self, es: EnvState, action: jax.Array) -> jax.Array:
-        """`action` (action_size,) as the safety filter would pass it if executed now (no latency): itself
-        where the filter keeps its twist, else the action of the twist the filter executes instead (a
-        shielded demonstrator's label, `learner.demo_shield`)."""
+    def shielded_action(self, es: EnvState, action: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(`action` (action_size,) as the safety filter would pass it if executed now (no latency), and
+        whether the filter overrides it ()): itself where the filter keeps its twist, else the action of
+        the twist the filter executes instead (a shielded demonstrator's label, `learner.demo_shield`;
+        the flag, `learner.demo_skip_unsafe`)."""
         body, _, overridden, _ = self._filter(es, *kinematics.execute(action, self.params))
-        return jnp.where(overridden, kinematics.body_twist_to_action(body, self.params), action)
+        return jnp.where(overridden, kinematics.body_twist_to_action(body, self.params), action), overridden
 
     def _filter(self, es: EnvState, body: jax.Array, wheels: jax.Array
                 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:

@@ -123,6 +123,11 @@ class LearnerConfig:
     # label is the twist the filter executes instead (`NavEnv.shielded_action`), so the actor imitates
     # a teacher that needs no override. Needs demo_label=collect and env.safety_filter=true.
     demo_shield: bool = False
+    # Imitate only where the env's filter would keep the demonstrator's twist executed now: the rows it
+    # would override get no imitation term, so there the critic (which learns overrides as collisions,
+    # override_reward) alone moves the actor. The flag is stored beside the label (`Agent.store_dim` 2 A
+    # + 1). Needs demo_label=collect and env.safety_filter=true; not with demo_shield.
+    demo_skip_unsafe: bool = False
     # Not in the paper: CAPS's temporal smoothness term in the actor loss (`losses.temporal_smoothness`),
     # weight on mean ||mu(s) - mu(s')||^2 (0 = off). A TD3 algo.
     smooth_weight: float = 0.0
@@ -365,6 +370,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("learner.demo_shield", not L.demo_shield or (L.demo != "none" and L.demo_label == "collect"),
            f"false unless learner.demo is set and learner.demo_label='collect' (got demo={L.demo!r}, "
            f"demo_label={L.demo_label!r})", L.demo_shield)
+    _check("learner.demo_skip_unsafe", not L.demo_skip_unsafe or (L.demo != "none" and L.demo_label == "collect"
+                                                                and not L.demo_shield),
+           f"false unless learner.demo is set, learner.demo_label='collect' and learner.demo_shield=false (got "
+           f"demo={L.demo!r}, demo_label={L.demo_label!r}, demo_shield={L.demo_shield})", L.demo_skip_unsafe)
     _check("learner.prior_mix", 0.0 < L.prior_mix < 1.0, "in (0, 1)", L.prior_mix)
     _check("curriculum.first_fraction", 0.0 <= cfg.curriculum.first_fraction <= 1.0, "in [0, 1]",
            cfg.curriculum.first_fraction)

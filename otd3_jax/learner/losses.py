@@ -83,7 +83,8 @@ def make_td3_losses(actor, critic, discount: float, policy_noise: float, noise_c
       demonstrator `demo` (obs (B, D) -> actions (B, A)) `demo_actor_loss`, with `demo_filter` only
       on rows where Q_1(s, demo(s)) > Q_1(s, mu(s)) (Nair et al. 2018's Q-filter), on the first
       `demo_rows` rows of the batch (0: all; a costly demonstrator labels fewer), its labels
-      batch["demo"] (B, A) where the batch has them (stored at collection); plus smooth_weight *
+      batch["demo"] (B, A) where the batch has them (stored at collection), and only on rows whose
+      batch["demo_keep"] (B,) bool holds where the batch has it (learner.demo_skip_unsafe); plus smooth_weight *
       `temporal_smoothness` when smooth_weight > 0.
     """
 
@@ -110,6 +111,9 @@ def make_td3_losses(actor, critic, discount: float, policy_noise: float, noise_c
             if demo_filter:  # Nair et al. 2018's Q-filter: imitate only where the critic rates the demo higher.
                 q_demo, _ = critic.apply(critic_params, labelled, d)
                 better = jax.lax.stop_gradient(q_demo > q1[: d.shape[0]])
+            if "demo_keep" in batch:  # Labels the safety filter would keep.
+                kept = batch["demo_keep"][rows]
+                better = kept if better is None else better & kept
             loss = demo_actor_loss(q1, a, d, demo_weight, better)
         if smooth_weight:  # CAPS's temporal term: the action one stored step later.
             a_next = actor.apply(actor_params, batch.get("step_next_obs", batch["next_obs"]))

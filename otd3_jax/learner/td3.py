@@ -35,8 +35,10 @@ def make_agent(cfg: TrainConfig, env) -> Agent:
     mix = lc.prior_mix if lc.action_prior == "hint-mix" else 0.0
     actor, critic = networks.Actor(hidden, act_dim, view, prior, mix), networks.TwinCritic(hidden, view)
     demo = networks.demonstrator(lc.demo, env)
-    # demo_label=collect: the buffer stores [action | demo(obs)] (2 A) and each batch is split back.
+    # demo_label=collect: the buffer stores [action | demo(obs)] (2 A) and each batch is split back;
+    # with demo_skip_unsafe a last column says whether the filter keeps the label (set by the loop).
     collect = demo is not None and lc.demo_label == "collect"
+    keep = collect and lc.demo_skip_unsafe
     critic_loss, actor_loss = losses.make_td3_losses(actor, critic, lc.discount, lc.policy_noise, lc.noise_clip,
                                                      demo, lc.smooth_weight, lc.demo_filter, lc.demo_rows)
     a_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.actor_lr))
@@ -60,7 +62,9 @@ def make_agent(cfg: TrainConfig, env) -> Agent:
         mu = actor.apply(params["actor"], obs)
         noisy = jnp.clip(mu + lc.expl_noise * jax.random.normal(k_n, mu.shape), -1.0, 1.0)
         a = jnp.where(warm, jax.random.uniform(k_r, mu.shape, minval=-1.0, maxval=1.0), noisy)
-        return a, (jnp.concatenate([a, demo(obs)], axis=-1) if collect else a)
+        if not collect:
+            return a, a
+        return a, jnp.concatenate([a, demo(obs)] + ([jnp.ones_like(a[..., :1])] if keep else []), axis=-1)
 
     def update(ts, sample: Sampler, key, i=None):
         """A critic update; the actor and the targets every `policy_delay` critic updates.
@@ -72,7 +76,10 @@ def make_agent(cfg: TrainConfig, env) -> Agent:
         k_b, k_n = jax.random.split(key)
         batch = sample(k_b)
         if collect:
-            batch = dict(batch, action=batch["action"][:, :act_dim], demo=batch["action"][:, act_dim:])
+            stored = batch["action"]
+            batch = dict(batch, action=stored[:, :act_dim], demo=stored[:, act_dim:2 * act_dim])
+            if keep:
+                batch["demo_keep"] = stored[:, 2 * act_dim] > 0.5
         (c_loss, aux), g = jax.value_and_grad(critic_loss, has_aux=True)(
             ts.params["critic"], ts.target["actor"], ts.target["critic"], batch, k_n)
         upd, c_opt = c_tx.update(g, ts.opt["critic"], ts.params["critic"])
@@ -100,4 +107,4 @@ def make_agent(cfg: TrainConfig, env) -> Agent:
                  relabelled=jnp.mean(batch["relabelled"].astype(jnp.float32)))
         return ts, m
 
-    return Agent(init=init, act=act, update=update, policy=policy, store_dim=2 * act_dim if collect else act_dim)
+    return Agent(init=init, act=act, update=update, policy=policy, store_dim=(2 * act_dim + int(keep)) if collect else act_dim)

@@ -120,9 +120,10 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
     the config's scenarios); the curriculum and hindsight relabelling need ours.
     """
     cfg = validate(cfg)
-    if cfg.learner.demo_shield and not cfg.env.safety_filter:
-        raise ValueError("learner.demo_shield=True needs env.safety_filter=true to train (the labels pass through "
-                         "the env's filter; got env.safety_filter=False)")
+    for name in ("demo_shield", "demo_skip_unsafe"):
+        if getattr(cfg.learner, name) and not cfg.env.safety_filter:
+            raise ValueError(f"learner.{name}=True needs env.safety_filter=true to train (the labels pass "
+                             "through the env's filter; got env.safety_filter=False)")
     ndev = 1 if mesh is None else mesh.devices.size
     if cfg.num_envs % ndev or cfg.learner.batch_size % ndev:
         raise ValueError(f"num_envs={cfg.num_envs} and learner.batch_size={cfg.learner.batch_size} must be "
@@ -299,10 +300,13 @@ def make_chunk(cfg: TrainConfig, env, agent: Agent, stages: tuple, fns: GoalFns 
         # COLLECT
         key, k_act, k_learn = jax.random.split(ts.key, 3)
         action, stored = agent.act(ts.params, ts.env_state.obs, k_act, ts.env_steps)
-        if cfg.learner.demo_shield:  # The stored label [action | demo] as the filter would pass it.
+        if cfg.learner.demo_shield or cfg.learner.demo_skip_unsafe:  # Stored [action | demo (| keep)].
             a = env.action_size
-            shield = jax.vmap(env.shielded_action)(ts.env_state.pipeline_state, stored[:, a:])
-            stored = stored.at[:, a:].set(shield)
+            shield, over = jax.vmap(env.shielded_action)(ts.env_state.pipeline_state, stored[:, a:2 * a])
+            if cfg.learner.demo_shield:  # The label as the filter would pass it.
+                stored = stored.at[:, a:2 * a].set(shield)
+            else:  # The label kept only where the filter would keep it.
+                stored = stored.at[:, 2 * a].set(1.0 - over.astype(stored.dtype))
         nxt = otd3_jax.env.step_batch(env)(ts.env_state, action)
         next_obs = nxt.info.get("last_obs", nxt.obs)
         trunc = nxt.info.get("truncation", jnp.zeros_like(nxt.done))
