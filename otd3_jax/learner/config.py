@@ -486,6 +486,10 @@ NAMED_PRESETS: dict[str, list[str]] = {
 # asks the network to need the filter rarely. docs/experiments.md says what it reaches.
 NAMED_PRESETS["otd3-field"] = [*NAMED_PRESETS["otd3-plus"], "env.safety_source=scan", "env.sensors=realistic",
                                "env.sensor_randomize=true", "scenario=procgen+procgen-fast+train-crowded+train-rooms"]
+# otd3-field imitating DWA only where the env's filter keeps its label (learner.demo_skip_unsafe):
+# elsewhere the critic, which learns an override as a collision, alone moves the actor. Chosen on the
+# dev split (docs/experiments.md, "Three training levers").
+NAMED_PRESETS["otd3-field-skip"] = [*NAMED_PRESETS["otd3-field"], "learner.demo_skip_unsafe=true"]
 
 
 def parse_overrides(overrides: list[str]) -> TrainConfig:
