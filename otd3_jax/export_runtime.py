@@ -304,26 +304,26 @@ class ScanFilter:
         self.seg = sf.get("segment", {})
         self.despike = bool(sf.get("despike", False))  # Exports before 2026-12-18's despike: none.
 
+    def _jump(self, r) -> np.ndarray:
+        """`safety.segment_jump`: the range difference that separates two surfaces near range r."""
+        return self.seg["jump"] + 3.0 * np.sqrt(2.0) * (self.noise_std + self.noise_rel * r)
+
     def bridged(self, ranges) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(ranges with single-beam outliers bridged, returns, bridged) (`safety.bridged`)."""
         hit = (ranges < self.rmax) & (ranges >= self.radius)
         rl, rr, hl, hr = np.roll(ranges, 1), np.roll(ranges, -1), np.roll(hit, 1), np.roll(hit, -1)
         mid = 0.5 * (rl + rr)
-        jump = self.seg["jump"] + 3.0 * np.sqrt(2.0) * (self.noise_std + self.noise_rel * mid)
+        jump = self._jump(mid)
         out = hl & hr & (np.abs(rl - rr) <= jump) & (~hit | (np.abs(ranges - mid) > jump))
         return np.where(out, mid, ranges), hit, out
 
     def _segments(self, ranges, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(segment per beam (N,), MAX_SEGMENTS where none; centroid x, y (K,); candidate (K,)) (`safety.segments`)."""
         g, k = self.seg, int(self.seg["max_segments"])
-
-        def jump(r):
-            return g["jump"] + 3.0 * np.sqrt(2.0) * (self.noise_std + self.noise_rel * r)
-
         r, hit, over = self.bridged(ranges)
         member = hit | over
         r_left, m_left = np.roll(r, 1), np.roll(member, 1)
-        start = member & (~m_left | (np.abs(r - r_left) > jump(np.minimum(r, r_left))))
+        start = member & (~m_left | (np.abs(r - r_left) > self._jump(np.minimum(r, r_left))))
         starts = np.cumsum(start)
         seg = np.maximum(np.where(starts == 0, starts[-1], starts) - 1, 0)
         seg = np.where(member & (seg < k), seg, k)

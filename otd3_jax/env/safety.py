@@ -204,6 +204,12 @@ def scan_motion(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, prev
     return jnp.repeat(rate, per_beam), confirmed
 
 
+def segment_jump(r: jax.Array, params: EnvParams) -> jax.Array:
+    """The range difference (shape of r) above which two neighbouring readings near range r belong to
+    different surfaces: SEG_JUMP + 3 sigma of two readings' difference."""
+    return SEG_JUMP + 3.0 * np.sqrt(2.0) * range_noise(r, params)
+
+
 def bridged(ranges: jax.Array, params: EnvParams) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(ranges with single-beam outliers bridged, returns (num_beams,) bool, bridged (num_beams,) bool) of a
     scan (num_beams,): a beam whose two neighbours agree with each other (within SEG_JUMP + 3 sigma of
@@ -213,7 +219,7 @@ def bridged(ranges: jax.Array, params: EnvParams) -> tuple[jax.Array, jax.Array,
     hit = (ranges < params.max_range) & (ranges >= params.robot_radius)
     rl, rr, hl, hr = jnp.roll(ranges, 1), jnp.roll(ranges, -1), jnp.roll(hit, 1), jnp.roll(hit, -1)
     mid = 0.5 * (rl + rr)
-    jump = SEG_JUMP + 3.0 * np.sqrt(2.0) * range_noise(mid, params)
+    jump = segment_jump(mid, params)
     out = hl & hr & (jnp.abs(rl - rr) <= jump) & (~hit | (jnp.abs(ranges - mid) > jump))
     return jnp.where(out, mid, ranges), hit, out
 
@@ -231,14 +237,10 @@ def segments(ranges: jax.Array, pose: jax.Array, params: EnvParams
     occluding walker or seen at grazing incidence borders one; a walker in front of a wall does not).
     """
     n, rmax, k = params.num_beams, params.max_range, MAX_SEGMENTS
-
-    def jump(r):
-        return SEG_JUMP + 3.0 * np.sqrt(2.0) * range_noise(r, params)
-
     r, hit, over = bridged(ranges, params)
     member = hit | over
     r_left, m_left = jnp.roll(r, 1), jnp.roll(member, 1)
-    start = member & (~m_left | (jnp.abs(r - r_left) > jump(jnp.minimum(r, r_left))))
+    start = member & (~m_left | (jnp.abs(r - r_left) > segment_jump(jnp.minimum(r, r_left), params)))
     starts = jnp.cumsum(start.astype(jnp.int32))
     # Beams before the first start continue the last segment (the ring wraps); no start: one segment.
     seg = jnp.maximum(jnp.where(starts == 0, starts[-1], starts) - 1, 0)
