@@ -424,24 +424,26 @@ class NavEnv(Env):
         """
         return self._filter(es, body, wheels)[:3]
 
-    def shielded_action(self, es: EnvState, action: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def shielded_action(self, es: EnvState, action: jax.Array, source: str | None = None
+                        ) -> tuple[jax.Array, jax.Array]:
         """(`action` (action_size,) as the safety filter would pass it if executed now (no latency), and
         whether the filter overrides it ()): itself where the filter keeps its twist, else the action of
         the twist the filter executes instead (a shielded demonstrator's label, `learner.demo_shield`;
-        the flag, `learner.demo_skip_unsafe`)."""
-        body, _, overridden, _ = self._filter(es, *kinematics.execute(action, self.params))
+        the flag, `learner.demo_skip_unsafe`). `source="oracle"` decides with the simulator's pedestrians
+        whatever the env's own source (`learner.demo_filter_source`: a privileged teacher, training only)."""
+        body, _, overridden, _ = self._filter(es, *kinematics.execute(action, self.params), source)
         return jnp.where(overridden, kinematics.body_twist_to_action(body, self.params), action), overridden
 
-    def _filter(self, es: EnvState, body: jax.Array, wheels: jax.Array
+    def _filter(self, es: EnvState, body: jax.Array, wheels: jax.Array, source: str | None = None
                 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
         """`safety_filter` and a fourth flag (): the policy's twist was unsafe, and kept as the best candidate.
 
-        The decision reads `EnvParams.safety_source`: the oracle (`_predicted_clearance`) or the scans
-        (`safety.scan_clearance`: the current and previous scan, their odometry poses, the twists); one
-        rule (`safety.select_twist`) picks the executed twist for both.
+        The decision reads `source` (default `EnvParams.safety_source`): the oracle
+        (`_predicted_clearance`) or the scans (`safety.scan_clearance`: the current and previous scan,
+        their odometry poses, the twists); one rule (`safety.select_twist`) picks the executed twist for both.
         """
         p = self.params
-        if p.safety_source == "scan":
+        if (source or p.safety_source) == "scan":
             return safety.scan_filter(es.lidar, es.scan_prev, es.pose, es.pose_prev, body, wheels, p)
         candidates = safety.candidate_twists(body, wheels, p)
         free, steps, clear = self._predicted_clearance(es, jnp.stack([b for b, _ in candidates]))

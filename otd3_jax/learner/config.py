@@ -128,6 +128,11 @@ class LearnerConfig:
     # override_reward) alone moves the actor. The flag is stored beside the label (`Agent.store_dim` 2 A
     # + 1). Needs demo_label=collect and env.safety_filter=true; not with demo_shield.
     demo_skip_unsafe: bool = False
+    # Which filter decides demo_shield's label and demo_skip_unsafe's flag: "env" (the env's own,
+    # env.safety_source) or "oracle" (the simulator's true pedestrians, whatever the env's source: a
+    # privileged teacher at training time only; the network and the deployed filter still read only
+    # the sensors).
+    demo_filter_source: str = "env"
     # Not in the paper: CAPS's temporal smoothness term in the actor loss (`losses.temporal_smoothness`),
     # weight on mean ||mu(s) - mu(s')||^2 (0 = off). A TD3 algo.
     smooth_weight: float = 0.0
@@ -370,6 +375,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("learner.demo_shield", not L.demo_shield or (L.demo != "none" and L.demo_label == "collect"),
            f"false unless learner.demo is set and learner.demo_label='collect' (got demo={L.demo!r}, "
            f"demo_label={L.demo_label!r})", L.demo_shield)
+    _check("learner.demo_filter_source", L.demo_filter_source in ("env", "oracle"), "'env' or 'oracle'",
+           L.demo_filter_source)
     _check("learner.demo_skip_unsafe", not L.demo_skip_unsafe or (L.demo != "none" and L.demo_label == "collect"
                                                                 and not L.demo_shield),
            f"false unless learner.demo is set, learner.demo_label='collect' and learner.demo_shield=false (got "

@@ -302,7 +302,9 @@ def make_chunk(cfg: TrainConfig, env, agent: Agent, stages: tuple, fns: GoalFns 
         action, stored = agent.act(ts.params, ts.env_state.obs, k_act, ts.env_steps)
         if cfg.learner.demo_shield or cfg.learner.demo_skip_unsafe:  # Stored [action | demo (| keep)].
             a = env.action_size
-            shield, over = jax.vmap(env.shielded_action)(ts.env_state.pipeline_state, stored[:, a:2 * a])
+            source = "oracle" if cfg.learner.demo_filter_source == "oracle" else None
+            shield, over = jax.vmap(functools.partial(env.shielded_action, source=source))(
+                ts.env_state.pipeline_state, stored[:, a:2 * a])
             if cfg.learner.demo_shield:  # The label as the filter would pass it.
                 stored = stored.at[:, a:2 * a].set(shield)
             else:  # The label kept only where the filter would keep it.
