@@ -195,7 +195,9 @@ def test_stored_demo_labels_give_the_actor_loss_of_labels_made_at_update_time():
                       (["learner.demo=hint", "env.path_hint=true", "her.strategy=none", "learner.demo_shield=true"],
                        "demo_label='update'"),
                       ([*COLLECT, "learner.demo_skip_unsafe=true", "learner.demo_shield=true"], "demo_shield=True"),
-                      (["learner.demo_skip_unsafe=true"], "demo='none'")]:
+                      (["learner.demo_skip_unsafe=true"], "demo='none'"),
+                      ([*COLLECT, "learner.demo_shield=true", "learner.demo_filter_source=teacher"], "'env' or 'oracle'"),
+                      ([*COLLECT, "learner.demo_filter_source=oracle"], "nothing else reads it")]:
         with pytest.raises(ValueError, match=word):
             parse_overrides(bad)
     # Shielded labels need the filter to train, not to evaluate (a policy may run with the filter off).

@@ -9,6 +9,7 @@ step stays `vmap(step)` bit for bit with the scan filter and realistic sensors o
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 
 import jax
@@ -503,6 +504,28 @@ def test_shielded_action_is_the_filters_twist_as_an_action(scan_env, scan_start)
     assert not bool(over)
     np.testing.assert_allclose(kinematics.body_twist_to_action(kinematics.execute(ahead * 0.5, p)[0], p),
                                ahead * 0.5, atol=1e-6)
+
+
+def test_oracle_shield_reads_the_pedestrians_the_scan_does_not_hold(scan_env, scan_start):
+    """learner.demo_filter_source=oracle: a pedestrian put 0.4 m ahead without rescanning is invisible to
+    the env's scan filter (the label is kept) and seen by the oracle source (the label is replaced);
+    with no pedestrian both keep it."""
+    p = scan_env.params
+    es = jax.tree.map(lambda x: x[0], scan_start.pipeline_state)
+    es = es.replace(scene=bare_scene(p), peds=es.peds.replace(mask=jnp.zeros_like(es.peds.mask)))
+    es = rescanned(scan_env, es.replace(pose=jnp.array([4.0, 4.0, 0.0], jnp.float32)))
+    ahead = jnp.array([1.0, 0.0, 0.0], jnp.float32)
+    walker = es.replace(peds=es.peds.replace(pos=es.peds.pos.at[0].set([4.4, 4.0]), vel=jnp.zeros_like(es.peds.vel),
+                                             mask=jnp.arange(es.peds.mask.shape[0]) < 1))
+    scan = jax.jit(scan_env.shielded_action)
+    oracle = jax.jit(functools.partial(scan_env.shielded_action, source="oracle"))
+    for state in (es, walker):
+        kept, over = scan(state, ahead)
+        np.testing.assert_array_equal(kept, ahead)
+        assert not bool(over)
+    assert not bool(oracle(es, ahead)[1])
+    label, over = oracle(walker, ahead)
+    assert bool(over) and not np.allclose(label, ahead)
 
 
 def test_observed_pending_action_layout_and_refusal():

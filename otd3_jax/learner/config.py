@@ -377,6 +377,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
            f"demo_label={L.demo_label!r})", L.demo_shield)
     _check("learner.demo_filter_source", L.demo_filter_source in ("env", "oracle"), "'env' or 'oracle'",
            L.demo_filter_source)
+    _check("learner.demo_filter_source", L.demo_filter_source == "env" or L.demo_shield or L.demo_skip_unsafe,
+           "'env' unless learner.demo_shield or learner.demo_skip_unsafe is true (nothing else reads it)",
+           L.demo_filter_source)
     _check("learner.demo_skip_unsafe", not L.demo_skip_unsafe or (L.demo != "none" and L.demo_label == "collect"
                                                                 and not L.demo_shield),
            f"false unless learner.demo is set, learner.demo_label='collect' and learner.demo_shield=false (got "
