@@ -342,9 +342,18 @@ def test_exported_scan_filter_equals_the_jax_filter_with_realistic_sensors(scan_
 @pytest.mark.slow  # Default-suite budget (issue 17): an env program of its own; -m slow runs it.
 def test_committed_scan_rollout_is_the_rollouts(scan_rollout):
     fresh = make_scan_rollout()
-    n = 12 * 8  # The first 8 steps to float rounding (later ones may part on another CPU family).
+    copies, steps = 12, 8  # Rows are step-major: row t * copies + c.
+    # To float rounding, per copy up to the step where it parts: on another CPU family (XLA vectorises
+    # for each ISA) a copy may part once a rounding difference flips a discrete choice (an AMD EPYC:
+    # copy 7 at step 7, by 0.07 in three observation entries). Every copy must agree over the first half
+    # of the steps and three quarters of the copies over all of them; a change to the code parts at once.
+    agree = np.ones((steps, copies), bool)
     for k in ("obs", "ranges", "prev_ranges", "pose", "prev_pose", "body"):
-        np.testing.assert_allclose(scan_rollout[k][:n], fresh[k][:n], rtol=0, atol=1e-4)
+        a, b = scan_rollout[k][:steps * copies], fresh[k][:steps * copies]
+        agree &= (np.abs(a - b) <= 1e-4).reshape(steps, copies, -1).all(axis=-1)
+    kept = np.cumsum(~agree, axis=0) == 0  # (steps, copies): the copy has not parted yet.
+    assert kept[: steps // 2].all() and kept[-1].sum() >= 3 * copies // 4, (
+        f"the committed scan rollout parted from today's code: steps agreeing per copy {kept.sum(axis=0)}")
 
 
 @pytest.mark.parametrize("args,message", [
