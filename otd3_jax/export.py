@@ -158,7 +158,8 @@ def metadata(cfg: config.TrainConfig, hidden: list[int], source: dict) -> dict:
                             "motion": p.scan_motion, "despike": p.despikes_scans, "segment": {
                                 "jump": safety.SEG_JUMP, "min_beams": safety.SEG_MIN_BEAMS,
                                 "max_radius": safety.SEG_MAX_RADIUS, "max_segments": safety.MAX_SEGMENTS,
-                                "centroid_tol": safety.CENTROID_TOL, "depth": safety.SEG_DEPTH}},
+                                "centroid_tol": safety.CENTROID_TOL, "depth": safety.SEG_DEPTH,
+                                "centroid_noise": p.scan_centroid_deadband}},
             "ped_radius": p.ped_radius,
             "path_hint": p.path_hint, "path_grid": p.path_grid, "path_lookahead": p.path_lookahead,
             "path_clearance": p.path_clearance, "path_margin": planner.PATH_MARGIN,

@@ -317,8 +317,9 @@ class ScanFilter:
         out = hl & hr & (np.abs(rl - rr) <= jump) & (~hit | (np.abs(ranges - mid) > jump))
         return np.where(out, mid, ranges), hit, out
 
-    def _segments(self, ranges, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(segment per beam (N,), MAX_SEGMENTS where none; centroid x, y (K,); candidate (K,)) (`safety.segments`)."""
+    def _segments(self, ranges, pose) -> tuple[np.ndarray, ...]:
+        """(segment per beam (N,), MAX_SEGMENTS where none; centre x, y (K,); candidate (K,); beams (K,);
+        extent (K,)) (`safety.segments`)."""
         g, k = self.seg, int(self.seg["max_segments"])
         r, hit, over = self.bridged(ranges)
         member = hit | over
@@ -345,13 +346,13 @@ class ScanFilter:
         push = g["depth"] / np.maximum(np.sqrt(ox * ox + oy * oy), 1e-3)
         cx, cy = cx + push * ox, cy + push * oy
         cand = (count >= g["min_beams"]) & (far2 <= g["max_radius"] ** 2) & ~occluded
-        return seg, cx, cy, cand
+        return seg, cx, cy, cand, count, np.sqrt(far2)
 
     def segment_motion(self, ranges, prev, pose, prev_pose) -> tuple[np.ndarray, np.ndarray]:
         """(world velocity (N, 2) m/s per current return, associated (N,) bool) (`safety.segment_motion`)."""
         k = int(self.seg["max_segments"])
-        seg, cx, cy, cand = self._segments(ranges, pose)
-        _, qx, qy, qcand = self._segments(prev, prev_pose)
+        seg, cx, cy, cand, count, extent = self._segments(ranges, pose)
+        _, qx, qy, qcand, qcount, qextent = self._segments(prev, prev_pose)
         d2 = (cx[:, None] - qx[None, :]) ** 2 + (cy[:, None] - qy[None, :]) ** 2
         d2 = np.where(cand[:, None] & qcand[None, :], d2, 1e6)
         back = np.argmin(d2, axis=1)
@@ -360,7 +361,13 @@ class ScanFilter:
         assoc = mutual & (d2.min(axis=1) <= gate * gate)
         dx, dy = cx - qx[back], cy - qy[back]
         rng = np.sqrt((cx - pose[0]) ** 2 + (cy - pose[1]) ** 2)
-        still = self.seg["centroid_tol"] + self.deadband * np.sqrt(2.0) * (self.noise_std + self.noise_rel * rng)
+        sigma = self.noise_std + self.noise_rel * rng
+        still = self.seg["centroid_tol"] + self.deadband * np.sqrt(2.0) * sigma
+        if self.seg.get("centroid_noise", False):  # Absent (exports before 2026-12-23): one reading's deadband.
+            n0, n1 = qcount[back], count
+            spread = np.sqrt(1.0 / np.maximum(n0, 1.0) + 1.0 / np.maximum(n1, 1.0))
+            still = (self.seg["centroid_tol"] + self.deadband * spread * sigma
+                     + np.abs(n1 - n0) / np.maximum(np.maximum(n0, n1), 1.0) * np.maximum(extent, qextent[back]))
         moving = assoc & (dx * dx + dy * dy > still * still)
         vel = np.concatenate([np.where(moving[:, None], np.stack([dx, dy], -1) / self.dt, 0.0), np.zeros((1, 2))])
         return vel[seg], np.append(assoc, False)[seg]

@@ -292,18 +292,21 @@ def test_exported_stack_with_the_scan_filter_equals_the_jax_stack(scan_rollout, 
         pol.command(pol(r["obs"][0]))
 
 
-def test_exported_scan_filter_equals_the_jax_filter_with_realistic_sensors(scan_rollout, tmp_path):
-    """With env.sensors=realistic (range-noise deadband, second-nearest sector ranges) the NumPy filter
-    gives the JAX filter's twist within 1e-5 on the recorded inputs read through the realistic sensor
-    model (noise, dropped and spurious beams), and overrides exactly where it does."""
+@pytest.mark.parametrize("centroid", [False, True])
+def test_exported_scan_filter_equals_the_jax_filter_with_realistic_sensors(centroid, scan_rollout, tmp_path):
+    """With env.sensors=realistic (range-noise deadband, second-nearest sector ranges; with and without
+    env.scan_centroid_deadband) the NumPy filter gives the JAX filter's twist within 1e-5 on the recorded
+    inputs read through the realistic sensor model (noise, dropped and spurious beams), and overrides
+    exactly where it does."""
     from otd3_jax.env import safety, sensors
 
-    overrides = ("env.safety_source=scan", "env.sensors=realistic")
+    overrides = ("env.safety_source=scan", "env.sensors=realistic", f"env.scan_centroid_deadband={str(centroid).lower()}")
     r = scan_rollout
     ex = export.load(os.path.join(PRETRAINED, SCAN_POLICY[0]), 0, overrides)
     npz, _, _ = export.write_numpy(ex, str(tmp_path / "plus.npz"))
     pol = _runtime(str(tmp_path)).Policy.load(npz)
     assert pol.metadata["env"]["scan_filter"]["range_noise"] == [sensors.RANGE_STD, sensors.RANGE_REL]
+    assert pol.metadata["env"]["scan_filter"]["segment"]["centroid_noise"] is centroid
     p = export.env_params(C.validate(C.merge_overrides(policy_config(os.path.join(PRETRAINED, SCAN_POLICY[0])),
                                                        list(overrides))))
     levels = jnp.asarray(sensors.NOMINAL)

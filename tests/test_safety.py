@@ -321,12 +321,31 @@ def test_spurious_returns_create_no_moving_segment():
     assert float(jnp.mean((vx < -0.3) & (vx > -0.9))) >= 0.9
 
 
+@pytest.mark.parametrize("centroid", [False, True])
+def test_a_slow_walker_is_seen_moving_with_the_centroid_deadband(centroid):
+    """A walker 2 m ahead crossing at 0.3 m/s, 200 pairs of realistic readings: one reading's deadband
+    (env.scan_centroid_deadband=false) reads it as standing nearly always; the deadband of its returns'
+    mean sees it moving at 0.15-0.45 m/s in nine pairs of ten. Standing at 1 m, it never moves."""
+    p = dataclasses.replace(make("eval-2", sensors="realistic", **SCAN, scan_motion="segments").params,
+                            scan_centroid_deadband=centroid)
+    q = jnp.array([4.0, 4.0, 0.0])
+    vel = jax.jit(jax.vmap(lambda a, b: safety.segment_motion(a, b, q, q, p)[0]))
+    prev = realistic_readings(scan_of_discs(p, q, [(6.0, 4.0, 0.25)]), p, 200, 100_000)
+    now = realistic_readings(scan_of_discs(p, q, [(6.0, 4.0 + 0.3 * p.dt, 0.25)]), p, 200, 0)
+    vy = np.asarray(vel(now, prev))[..., 1].max(axis=1)
+    seen = float(np.mean((vy > 0.15) & (vy < 0.45)))
+    assert seen >= 0.85 if centroid else seen <= 0.05
+    near = scan_of_discs(p, q, [(5.0, 4.0, 0.25)])
+    standing = vel(realistic_readings(near, p, 200, 0), realistic_readings(near, p, 200, 100_000))
+    assert int(jnp.sum(jnp.any(standing != 0.0, axis=(1, 2)))) <= (0 if centroid else 5)
+
+
 def test_segments_wrap_around_the_ring_and_keep_fixed_shapes():
     """A walker straight ahead is hit by the last and the first beams: one segment, not two, its centre
     found; the arrays have MAX_SEGMENTS rows whatever the scan."""
     p = make("eval-2", **SCAN, scan_motion="segments").params
     q = jnp.array([4.0, 4.0, 0.0])
-    seg, cx, cy, cand = safety.segments(scan_of_discs(p, q, [(5.0, 4.0, 0.25)]), q, p)
+    seg, cx, cy, cand = safety.segments(scan_of_discs(p, q, [(5.0, 4.0, 0.25)]), q, p)[:4]
     hits = np.asarray(seg) < safety.MAX_SEGMENTS
     assert hits[0] and hits[-1] and len(set(np.asarray(seg)[hits])) == 1
     assert cx.shape == cy.shape == cand.shape == (safety.MAX_SEGMENTS,) and int(cand.sum()) == 1

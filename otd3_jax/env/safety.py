@@ -37,6 +37,7 @@ The scan source (choices written down in docs/method.md, D6):
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -224,10 +225,19 @@ def bridged(ranges: jax.Array, params: EnvParams) -> tuple[jax.Array, jax.Array,
     return jnp.where(out, mid, ranges), hit, out
 
 
-def segments(ranges: jax.Array, pose: jax.Array, params: EnvParams
-             ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """A scan (num_beams,) at odometry pose (3,) cut into segments: (segment of each beam (num_beams,)
-    int32, MAX_SEGMENTS where none; centroid x, y (K,) world frame; candidate (K,) bool).
+class Segments(NamedTuple):
+    """A scan cut into segments (`segments`); K = MAX_SEGMENTS."""
+
+    seg: jax.Array  # (num_beams,) int32 segment of each beam, K where none.
+    cx: jax.Array  # (K,) world-frame centre x (the centroid pushed SEG_DEPTH away from the sensor).
+    cy: jax.Array  # (K,) centre y.
+    candidate: jax.Array  # (K,) bool: may move (small, foreground, SEG_MIN_BEAMS or more).
+    beams: jax.Array  # (K,) float32 beams in the segment.
+    extent: jax.Array  # (K,) m, farthest return from the centroid.
+
+
+def segments(ranges: jax.Array, pose: jax.Array, params: EnvParams) -> Segments:
+    """A scan (num_beams,) at odometry pose (3,) cut into segments.
 
     Consecutive returns within SEG_JUMP (+ noise) of each other in range are one segment (the ring of
     beams wraps). A single beam whose two neighbours agree with each other but not with it (a dropped
@@ -262,7 +272,7 @@ def segments(ranges: jax.Array, pose: jax.Array, params: EnvParams
     push = SEG_DEPTH / jnp.maximum(jnp.sqrt(ox * ox + oy * oy), 1e-3)
     cx, cy = cx + push * ox, cy + push * oy  # The object's centre, behind its visible arc.
     candidate = (count >= SEG_MIN_BEAMS) & (far2 <= SEG_MAX_RADIUS ** 2) & ~occluded
-    return seg, cx, cy, candidate
+    return Segments(seg, cx, cy, candidate, count, jnp.sqrt(jnp.maximum(far2, 0.0)))  # Empty: -inf.
 
 
 def segment_motion(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, prev_pose: jax.Array,
@@ -273,10 +283,11 @@ def segment_motion(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, p
     Candidate segments (`segments`) of the current and the previous scan are associated when each is
     the other's nearest in the world frame, within the gate (GATE_SPEED * dt + TOLERANCE); the
     velocity is the centroids' displacement / dt, zero when the displacement is within CENTROID_TOL +
-    the range-noise deadband (DEADBAND_SIGMAS). Every other return (walls, unassociated segments,
+    DEADBAND_SIGMAS standard deviations of the two centroids' difference (the range noise over the
+    square root of each segment's beams; `scan_centroid_deadband`). Every other return (walls, unassociated segments,
     segments beyond MAX_SEGMENTS) stands still and is not associated."""
-    seg, cx, cy, cand = segments(ranges, pose, params)
-    _, qx, qy, qcand = segments(prev_ranges, prev_pose, params)
+    seg, cx, cy, cand, count, extent = segments(ranges, pose, params)
+    _, qx, qy, qcand, qcount, qextent = segments(prev_ranges, prev_pose, params)
     d2 = (cx[:, None] - qx[None, :]) ** 2 + (cy[:, None] - qy[None, :]) ** 2
     d2 = jnp.where(cand[:, None] & qcand[None, :], d2, FAR)
     back = jnp.argmin(d2, axis=1)  # (K,) nearest previous segment of each current one
@@ -287,6 +298,14 @@ def segment_motion(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, p
     dx, dy = cx - qx[back], cy - qy[back]
     rng = jnp.sqrt((cx - pose[0]) ** 2 + (cy - pose[1]) ** 2)
     still = CENTROID_TOL + DEADBAND_SIGMAS * np.sqrt(2.0) * range_noise(rng, params)
+    if params.scan_centroid_deadband:
+        # The mean of n noisy returns is sqrt(n) times steadier than one reading; but a segment that
+        # lost or gained beams at an end (a dropped pair, a split) shifts its centroid by about the
+        # lost share of its half-width, which is no motion.
+        n0, n1 = qcount[back], count
+        spread = jnp.sqrt(1.0 / jnp.maximum(n0, 1.0) + 1.0 / jnp.maximum(n1, 1.0))
+        still = (CENTROID_TOL + DEADBAND_SIGMAS * spread * range_noise(rng, params)
+                 + jnp.abs(n1 - n0) / jnp.maximum(jnp.maximum(n0, n1), 1.0) * jnp.maximum(extent, qextent[back]))
     moving = assoc & (dx * dx + dy * dy > still * still)
     vel = jnp.where(moving[:, None], jnp.stack([dx, dy], -1) / params.dt, 0.0)  # (K, 2)
     per_beam = vel.at[seg].get(mode="fill", fill_value=0.0)

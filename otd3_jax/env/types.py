@@ -85,6 +85,11 @@ class EnvParams:
     # Realistic sensors: the scan filter bridges single-beam outliers of both scans first
     # (`safety.bridged`: spurious returns, dropped beams), the term that cost it most (docs/experiments.md).
     scan_despike: bool = True
+    # Realistic sensors: a segment's centroid counts as moving beyond the deadband of the mean of its
+    # returns (sigma / sqrt(beams), plus the shift of beams lost at an end), not of one reading's, which
+    # reads walkers slower than ~0.5 m/s at 2 m as standing. Off by default: on the dev split it lets
+    # through a third fewer unsafe twists and moves no success rate (docs/experiments.md, 2026-12-23).
+    scan_centroid_deadband: bool = False
     # Realistic sensors: also observe the action commanded at the last step, which the base executes at
     # this one (`EnvState.pending`; a robot knows what it sent). Without it the latency hides from the
     # learner which action a step's outcome belongs to.
