@@ -10,7 +10,9 @@ scan filter's overrides the oracle would not have made (false alarms); the share
 twist the oracle calls unsafe (what a perfect filter would have to replace); and the share of those
 the scan filter let through (misses). Keys: run_dir, scenario (eval-1 | eval-2 | eval-3; the test
 split's evaluation seeds are refused), seed (evaluation seed, 0), sensors (ideal | realistic), copies
-(16), steps (600). A diagnostic of the dev split: episodes auto-reset, nothing is pooled by attempt.
+(16), steps (600); `env.<option>=<value>` pairs change the policy's env options for both filters (e.g.
+env.scan_centroid_deadband=true), checked before compiling. A diagnostic of the dev split: episodes
+auto-reset, nothing is pooled by attempt.
 """
 
 from __future__ import annotations
@@ -28,16 +30,24 @@ class AgreementConfig:
     sensors: str = "realistic"
     copies: int = 16
     steps: int = 600
+    env_overrides: tuple[str, ...] = ()  # `env.<option>=<value>` pairs, from the arguments that start with env.
 
 
 def parse(argv: list[str]) -> AgreementConfig:
     """AgreementConfig from `key=value` arguments; ValueError names a bad key or value (before compiling)."""
+    import dataclasses
+
     from otd3_jax.env.types import SENSOR_MODELS
-    from otd3_jax.learner.config import merge_overrides
+    from otd3_jax.learner.config import merge_overrides, validate
+    from otd3_jax.learner.run import policy_config
     from otd3_jax.splits import refuse_test
 
-    cfg = merge_overrides(AgreementConfig, argv, what="argument")
+    env_args = tuple(a for a in argv if a.startswith("env."))
+    cfg = merge_overrides(AgreementConfig, [a for a in argv if not a.startswith("env.")], what="argument")
     check_run_dir(cfg.run_dir)
+    if env_args:
+        validate(merge_overrides(policy_config(cfg.run_dir), list(env_args), what="env option"))
+        cfg = dataclasses.replace(cfg, env_overrides=env_args)
     if cfg.scenario not in ("eval-1", "eval-2", "eval-3"):
         raise ValueError(f"scenario={cfg.scenario!r} is invalid: must be one of ('eval-1', 'eval-2', 'eval-3')")
     if cfg.sensors not in SENSOR_MODELS:
@@ -61,7 +71,8 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
 
     params, tcfg, policy = load_policy(cfg.run_dir)
     tcfg = validate(merge_overrides(tcfg, ["env.safety_filter=true", "env.safety_source=scan",
-                                           f"env.sensors={cfg.sensors}", "env.sensor_randomize=false"],
+                                           f"env.sensors={cfg.sensors}", "env.sensor_randomize=false",
+                                           *cfg.env_overrides],
                                     what="env option"))
     kw = env_kwargs(tcfg)
     env, oracle = E.make(cfg.scenario, **kw), E.make(cfg.scenario, **dict(kw, safety_source="oracle"))

@@ -19,6 +19,10 @@ def test_bad_arguments_and_test_seeds_are_refused(capsys):
     assert filter_agreement.main([f"run_dir={FIELD}", "copies=0"]) == 2
     assert filter_agreement.main([f"run_dir={FIELD}", "seed=1009"]) == 2  # A test-split evaluation seed.
     assert "1009" in capsys.readouterr().err
+    assert filter_agreement.main([f"run_dir={FIELD}", "env.safety_margin=-1"]) == 2  # An env option, checked.
+    assert "safety_margin" in capsys.readouterr().err
+    cfg = filter_agreement.parse([f"run_dir={FIELD}", "env.scan_centroid_deadband=true", "copies=2"])
+    assert cfg.env_overrides == ("env.scan_centroid_deadband=true",) and cfg.copies == 2
 
 
 @pytest.mark.slow
