@@ -8,8 +8,10 @@ it asked for is also checked by the oracle (`NavEnv.is_safe`: the true pedestria
 margin and horizon). Printed, over all seeds, copies and steps: the override rate; the share of the
 scan filter's overrides the oracle would not have made (false alarms); the share of steps whose asked
 twist the oracle calls unsafe (what a perfect filter would have to replace); and the share of those
-the scan filter let through (misses). Keys: run_dir, scenario (eval-1 | eval-2 | eval-3; the test
-split's evaluation seeds are refused), seed (evaluation seed, 0), sensors (ideal | realistic), copies
+the scan filter let through (misses); the goals reached; and each pedestrian collision under one
+cause (`collision_causes`: the asked twist let through, a replacement the filter judged safe and the
+oracle not, no candidate judged safe while the oracle had one, none oracle-safe either, or none
+unsafe). Keys: run_dir, scenario (eval-1 | eval-2 | eval-3; the test split's evaluation seeds are refused), seed (evaluation seed, 0), sensors (ideal | realistic), copies
 (16), steps (600); `env.<option>=<value>` pairs change the policy's env options for both filters (e.g.
 env.scan_centroid_deadband=true), checked before compiling. A diagnostic of the dev split: episodes
 auto-reset, nothing is pooled by attempt.
@@ -18,6 +20,8 @@ auto-reset, nothing is pooled by attempt.
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import numpy as np
 
 from experiments import check_run_dir, main_of
 
@@ -59,13 +63,43 @@ def parse(argv: list[str]) -> AgreementConfig:
     return cfg
 
 
+# Pedestrian collisions by the first executed twist the oracle calls unsafe in the WINDOW steps up to
+# and including the colliding one (the horizon of the default evade filter): `collision_causes`.
+WINDOW = 4
+CAUSES = ("missed", "wrong_pick", "false_trap", "trapped", "oracle_safe")
+
+
+def collision_causes(ped: np.ndarray, exec_safe: np.ndarray, overridden: np.ndarray, judged_safe: np.ndarray,
+                     any_safe: np.ndarray) -> dict[str, int]:
+    """Each pedestrian collision (ped (T, C) bool: at the step's end) counted under one cause, read at
+    the first step of its window (WINDOW steps up to it, same copy) whose executed twist the oracle calls
+    unsafe (exec_safe (T, C)): `missed` the asked twist was executed (not overridden); `wrong_pick` the
+    filter replaced it by one it judged safe (judged_safe) and the oracle did not; `false_trap` it judged no
+    candidate safe while the oracle had one (any_safe); `trapped` no candidate was oracle-safe either;
+    `oracle_safe` every executed twist of the window was oracle-safe."""
+    out = dict.fromkeys(CAUSES, 0)
+    for t, c in zip(*np.nonzero(ped)):
+        lo = max(0, t - WINDOW + 1)
+        bad = np.nonzero(~exec_safe[lo:t + 1, c])[0]
+        if not len(bad):
+            out["oracle_safe"] += 1
+            continue
+        i = lo + bad[0]
+        out["missed" if not overridden[i, c] else "wrong_pick" if judged_safe[i, c]
+            else "false_trap" if any_safe[i, c] else "trapped"] += 1
+    return out
+
+
 def agreement(cfg: AgreementConfig) -> dict[str, int]:
     """Counts over seeds x copies x steps: steps, overrides, overrides the oracle would not make,
-    oracle-unsafe asked twists, and those the scan filter let through."""
+    oracle-unsafe asked twists, those the scan filter let through, goals, and the pedestrian
+    collisions by cause (`collision_causes`, keys collision_<cause>)."""
     import jax
+    import jax.numpy as jnp
     import numpy as np
 
     import otd3_jax.env as E
+    from otd3_jax.env import safety
     from otd3_jax.learner.config import env_kwargs, merge_overrides, validate
     from otd3_jax.learner.run import load_policy
 
@@ -76,27 +110,42 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
                                     what="env option"))
     kw = env_kwargs(tcfg)
     env, oracle = E.make(cfg.scenario, **kw), E.make(cfg.scenario, **dict(kw, safety_source="oracle"))
+    pe = env.params
     seeds = jax.tree.leaves(params)[0].shape[0] if tcfg.num_seeds > 1 else 1
+
+    def judged_safe(e, b):  # Does the scan filter call twist b (3,) safe? (free and clear for the horizon)
+        free, steps, _ = safety.scan_clearance(e.lidar, e.scan_prev, e.pose, e.pose_prev, b[None], pe)
+        return free[0] & (steps[0] == pe.safety_horizon)
 
     @jax.jit
     def rollout(p, key):
         def body(st, _):
             action = policy(p, st.obs)
             es = st.pipeline_state
-            twist, _ = jax.vmap(env.executed_twist)(es, action)  # The twist this step executes (latency).
+            twist, wheels = jax.vmap(env.executed_twist)(es, action)  # The twist this step executes (latency).
             safe = jax.vmap(oracle.is_safe)(es, twist)
+            executed = jax.vmap(env.safety_filter)(es, twist, wheels)[0]
+            exec_safe = jax.vmap(oracle.is_safe)(es, executed)
+            any_safe = jax.vmap(lambda e, b, w: jnp.any(jnp.stack([oracle.is_safe(e, c) for c, _ in
+                                                                    safety.candidate_twists(b, w, pe)])))(es, twist, wheels)
+            # Whether the source judged the executed twist safe (env.safety_source=oracle: the oracle itself).
+            judged = jax.vmap(judged_safe)(es, executed) if pe.safety_source == "scan" else exec_safe
             nxt = env.step_batch(st, action)
-            return nxt, (nxt.metrics["overrides"] > 0.5, safe)
+            return nxt, (nxt.metrics["overrides"] > 0.5, safe, exec_safe, any_safe, judged,
+                         nxt.metrics["ped_collisions"] > 0.5, nxt.metrics["goals"] > 0.5)
 
         st = jax.vmap(env.reset)(jax.random.split(key, cfg.copies))
         return jax.lax.scan(body, st, None, length=cfg.steps)[1]
 
-    out = dict(steps=0, overrides=0, false_alarms=0, oracle_unsafe=0, misses=0)
+    out = dict(steps=0, overrides=0, false_alarms=0, oracle_unsafe=0, misses=0, goals=0,
+               **{f"collision_{k}": 0 for k in CAUSES})
     for s in range(seeds):
         p = jax.tree.map(lambda x: x[s], params) if tcfg.num_seeds > 1 else params
-        ov, safe = (np.asarray(x) for x in rollout(p, jax.random.PRNGKey(cfg.seed)))
+        ov, safe, exec_safe, any_safe, judged, ped, goals = (np.asarray(x) for x in rollout(p, jax.random.PRNGKey(cfg.seed)))
+        causes = collision_causes(ped, exec_safe, ov, judged, any_safe)
         for k, v in dict(steps=ov.size, overrides=ov.sum(), false_alarms=(ov & safe).sum(),
-                         oracle_unsafe=(~safe).sum(), misses=(~ov & ~safe).sum()).items():
+                         oracle_unsafe=(~safe).sum(), misses=(~ov & ~safe).sum(), goals=goals.sum(),
+                         **{f"collision_{k}": n for k, n in causes.items()}).items():
             out[k] += int(v)
     return out
 
@@ -111,6 +160,8 @@ def main(argv: list[str] | None = None) -> int:
               f"twist) {share(c['false_alarms'], c['overrides']):.3f} of the overrides; asked twists the oracle "
               f"calls unsafe {share(c['oracle_unsafe'], c['steps']):.3f} of the steps, of them let through "
               f"(misses) {share(c['misses'], c['oracle_unsafe']):.3f}")
+        print(f"{c['goals']} goals; pedestrian collisions by the first oracle-unsafe executed twist of the "
+              f"{WINDOW} steps up to each: " + ", ".join(f"{k} {c['collision_' + k]}" for k in CAUSES))
         return 0
 
     return main_of(body, argv, __doc__)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import pytest
 
 from experiments import filter_agreement
@@ -25,6 +26,23 @@ def test_bad_arguments_and_test_seeds_are_refused(capsys):
     assert cfg.env_overrides == ("env.scan_centroid_deadband=true",) and cfg.copies == 2
 
 
+def test_collision_causes_reads_the_first_unsafe_step_of_each_window():
+    """Five collisions in five copies, one per cause, each decided by the first oracle-unsafe executed
+    twist within WINDOW steps up to it; an unsafe step before the window does not count."""
+    t, c = 8, 5
+    ped, exec_safe = np.zeros((t, c), bool), np.ones((t, c), bool)
+    over, judged, any_safe = np.ones((t, c), bool), np.zeros((t, c), bool), np.ones((t, c), bool)
+    ped[7] = True
+    exec_safe[5, :4] = False
+    over[5, 0] = False  # missed
+    judged[5, 1] = True  # wrong_pick
+    any_safe[5, 3] = False  # trapped; copy 2: false_trap
+    exec_safe[6, 0] = False  # Later than the first unsafe step: not read.
+    exec_safe[2, 4] = False  # Before the window: copy 4 is oracle_safe.
+    got = filter_agreement.collision_causes(ped, exec_safe, over, judged, any_safe)
+    assert got == dict(missed=1, wrong_pick=1, false_trap=1, trapped=1, oracle_safe=1)
+
+
 @pytest.mark.slow
 def test_tiny_run_counts_are_consistent():
     c = filter_agreement.agreement(filter_agreement.parse([f"run_dir={FIELD}", "copies=4", "steps=30"]))
@@ -33,3 +51,5 @@ def test_tiny_run_counts_are_consistent():
     assert 0 <= c["misses"] <= c["oracle_unsafe"] <= c["steps"]
     # Every override is either a false alarm or caught an oracle-unsafe twist.
     assert c["overrides"] - c["false_alarms"] == c["oracle_unsafe"] - c["misses"]
+    assert 0 <= sum(c[f"collision_{k}"] for k in filter_agreement.CAUSES) <= c["steps"]
+    assert 0 <= c["goals"] <= c["steps"]
