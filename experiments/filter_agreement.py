@@ -155,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = parse(args)
         c = agreement(cfg)
         share = lambda a, b: a / max(b, 1)  # noqa: E731
-        print(f"{cfg.run_dir} on {cfg.scenario} (seed {cfg.seed}), scan filter, {cfg.sensors} sensors: {c}")
+        extra = "".join(f", {o}" for o in cfg.env_overrides)
+        print(f"{cfg.run_dir} on {cfg.scenario} (seed {cfg.seed}), scan filter, {cfg.sensors} sensors{extra}: {c}")
         print(f"override rate {share(c['overrides'], c['steps']):.3f}; false alarms (the oracle would keep the "
               f"twist) {share(c['false_alarms'], c['overrides']):.3f} of the overrides; asked twists the oracle "
               f"calls unsafe {share(c['oracle_unsafe'], c['steps']):.3f} of the steps, of them let through "
