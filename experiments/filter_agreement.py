@@ -11,8 +11,9 @@ twist the oracle calls unsafe (what a perfect filter would have to replace); and
 the scan filter let through (misses); the goals reached; and each pedestrian collision under one
 cause (`collision_causes`: the asked twist let through, a replacement the filter judged safe and the
 oracle not, no candidate judged safe while the oracle had one, none oracle-safe either, or none
-unsafe). Keys: run_dir, scenario (eval-1 | eval-2 | eval-3; the test split's evaluation seeds are refused), seed (evaluation seed, 0), sensors (ideal | realistic), copies
-(16), steps (600); `env.<option>=<value>` pairs change the policy's env options for both filters (e.g.
+unsafe). Keys: run_dir, scenario (eval-1 | eval-2 | eval-3; the test split's evaluation seeds are
+refused), seed (evaluation seed, 0), sensors (ideal | realistic), copies (16), steps (600);
+`env.<option>=<value>` pairs change the policy's env options for both filters (e.g.
 env.scan_centroid_deadband=true), checked before compiling. A diagnostic of the dev split: episodes
 auto-reset, nothing is pooled by attempt.
 """
@@ -117,6 +118,9 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
         free, steps, _ = safety.scan_clearance(e.lidar, e.scan_prev, e.pose, e.pose_prev, b[None], pe)
         return free[0] & (steps[0] == pe.safety_horizon)
 
+    def any_oracle_safe(e, b, w):  # Is any of the filter's candidates for twist b (3,) oracle-safe?
+        return jnp.any(jnp.stack([oracle.is_safe(e, c) for c, _ in safety.candidate_twists(b, w, pe)]))
+
     @jax.jit
     def rollout(p, key):
         def body(st, _):
@@ -126,8 +130,7 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
             safe = jax.vmap(oracle.is_safe)(es, twist)
             executed = jax.vmap(env.safety_filter)(es, twist, wheels)[0]
             exec_safe = jax.vmap(oracle.is_safe)(es, executed)
-            any_safe = jax.vmap(lambda e, b, w: jnp.any(jnp.stack([oracle.is_safe(e, c) for c, _ in
-                                                                    safety.candidate_twists(b, w, pe)])))(es, twist, wheels)
+            any_safe = jax.vmap(any_oracle_safe)(es, twist, wheels)
             # Whether the source judged the executed twist safe (env.safety_source=oracle: the oracle itself).
             judged = jax.vmap(judged_safe)(es, executed) if pe.safety_source == "scan" else exec_safe
             nxt = env.step_batch(st, action)
@@ -141,7 +144,8 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
                **{f"collision_{k}": 0 for k in CAUSES})
     for s in range(seeds):
         p = jax.tree.map(lambda x: x[s], params) if tcfg.num_seeds > 1 else params
-        ov, safe, exec_safe, any_safe, judged, ped, goals = (np.asarray(x) for x in rollout(p, jax.random.PRNGKey(cfg.seed)))
+        runs = rollout(p, jax.random.PRNGKey(cfg.seed))
+        ov, safe, exec_safe, any_safe, judged, ped, goals = (np.asarray(x) for x in runs)
         causes = collision_causes(ped, exec_safe, ov, judged, any_safe)
         for k, v in dict(steps=ov.size, overrides=ov.sum(), false_alarms=(ov & safe).sum(),
                          oracle_unsafe=(~safe).sum(), misses=(~ov & ~safe).sum(), goals=goals.sum(),

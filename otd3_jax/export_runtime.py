@@ -363,7 +363,7 @@ class ScanFilter:
         rng = np.sqrt((cx - pose[0]) ** 2 + (cy - pose[1]) ** 2)
         sigma = self.noise_std + self.noise_rel * rng
         still = self.seg["centroid_tol"] + self.deadband * np.sqrt(2.0) * sigma
-        if self.seg.get("centroid_noise", False):  # Absent (exports before 2026-12-23): one reading's deadband.
+        if self.seg.get("centroid_noise", False):  # False or absent (exports before 2026-12-23): the one above.
             n0, n1 = qcount[back], count
             spread = np.sqrt(1.0 / np.maximum(n0, 1.0) + 1.0 / np.maximum(n1, 1.0))
             still = (self.seg["centroid_tol"] + self.deadband * spread * sigma

@@ -300,7 +300,8 @@ def test_exported_scan_filter_equals_the_jax_filter_with_realistic_sensors(centr
     exactly where it does."""
     from otd3_jax.env import safety, sensors
 
-    overrides = ("env.safety_source=scan", "env.sensors=realistic", f"env.scan_centroid_deadband={str(centroid).lower()}")
+    overrides = ("env.safety_source=scan", "env.sensors=realistic",
+                 f"env.scan_centroid_deadband={str(centroid).lower()}")
     r = scan_rollout
     ex = export.load(os.path.join(PRETRAINED, SCAN_POLICY[0]), 0, overrides)
     npz, _, _ = export.write_numpy(ex, str(tmp_path / "plus.npz"))

@@ -272,7 +272,7 @@ def segments(ranges: jax.Array, pose: jax.Array, params: EnvParams) -> Segments:
     push = SEG_DEPTH / jnp.maximum(jnp.sqrt(ox * ox + oy * oy), 1e-3)
     cx, cy = cx + push * ox, cy + push * oy  # The object's centre, behind its visible arc.
     candidate = (count >= SEG_MIN_BEAMS) & (far2 <= SEG_MAX_RADIUS ** 2) & ~occluded
-    return Segments(seg, cx, cy, candidate, count, jnp.sqrt(jnp.maximum(far2, 0.0)))  # Empty: -inf.
+    return Segments(seg, cx, cy, candidate, count, jnp.sqrt(jnp.maximum(far2, 0.0)))  # An empty segment's max: -inf.
 
 
 def segment_motion(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, prev_pose: jax.Array,
@@ -283,9 +283,10 @@ def segment_motion(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, p
     Candidate segments (`segments`) of the current and the previous scan are associated when each is
     the other's nearest in the world frame, within the gate (GATE_SPEED * dt + TOLERANCE); the
     velocity is the centroids' displacement / dt, zero when the displacement is within CENTROID_TOL +
-    DEADBAND_SIGMAS standard deviations of the two centroids' difference (the range noise over the
-    square root of each segment's beams; `scan_centroid_deadband`). Every other return (walls, unassociated segments,
-    segments beyond MAX_SEGMENTS) stands still and is not associated."""
+    the range-noise deadband (DEADBAND_SIGMAS; with `scan_centroid_deadband` that of the two centroids'
+    difference, the noise over the square root of each segment's beams, plus the shift of beams lost at
+    an end). Every other return (walls, unassociated segments, segments beyond MAX_SEGMENTS) stands
+    still and is not associated."""
     seg, cx, cy, cand, count, extent = segments(ranges, pose, params)
     _, qx, qy, qcand, qcount, qextent = segments(prev_ranges, prev_pose, params)
     d2 = (cx[:, None] - qx[None, :]) ** 2 + (cy[:, None] - qy[None, :]) ** 2
