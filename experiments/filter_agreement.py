@@ -97,7 +97,6 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
     collisions by cause (`collision_causes`, keys collision_<cause>)."""
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     import otd3_jax.env as E
     from otd3_jax.env import safety
@@ -116,7 +115,7 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
 
     def judged_safe(e, b):  # Does the scan filter call twist b (3,) safe? (free and clear for the horizon)
         free, steps, _ = safety.scan_clearance(e.lidar, e.scan_prev, e.pose, e.pose_prev, b[None], pe)
-        return free[0] & (steps[0] == pe.safety_horizon)
+        return safety.safe_twists(free, steps, pe)[0]
 
     def any_oracle_safe(e, b, w):  # Is any of the filter's candidates for twist b (3,) oracle-safe?
         return jnp.any(jnp.stack([oracle.is_safe(e, c) for c, _ in safety.candidate_twists(b, w, pe)]))

@@ -361,13 +361,12 @@ class ScanFilter:
         assoc = mutual & (d2.min(axis=1) <= gate * gate)
         dx, dy = cx - qx[back], cy - qy[back]
         rng = np.sqrt((cx - pose[0]) ** 2 + (cy - pose[1]) ** 2)
-        sigma = self.noise_std + self.noise_rel * rng
-        still = self.seg["centroid_tol"] + self.deadband * np.sqrt(2.0) * sigma
-        if self.seg.get("centroid_noise", False):  # False or absent (exports before 2026-12-23): the one above.
+        spread, lost = np.sqrt(2.0), 0.0  # centroid_noise false or absent (exports before 2026-12-23).
+        if self.seg.get("centroid_noise", False):
             n0, n1 = qcount[back], count
             spread = np.sqrt(1.0 / np.maximum(n0, 1.0) + 1.0 / np.maximum(n1, 1.0))
-            still = (self.seg["centroid_tol"] + self.deadband * spread * sigma
-                     + np.abs(n1 - n0) / np.maximum(np.maximum(n0, n1), 1.0) * np.maximum(extent, qextent[back]))
+            lost = np.abs(n1 - n0) / np.maximum(np.maximum(n0, n1), 1.0) * np.maximum(extent, qextent[back])
+        still = self.seg["centroid_tol"] + self.deadband * spread * (self.noise_std + self.noise_rel * rng) + lost
         moving = assoc & (dx * dx + dy * dy > still * still)
         vel = np.concatenate([np.where(moving[:, None], np.stack([dx, dy], -1) / self.dt, 0.0), np.zeros((1, 2))])
         return vel[seg], np.append(assoc, False)[seg]

@@ -389,7 +389,7 @@ class NavEnv(Env):
         """Safety filter (D6, Algorithm 1 lines 10-14): is the pose predicted after dt free, and kept
         clear of pedestrians over the safety horizon? ()"""
         free, steps, _ = self._predicted_clearance(es, body[None])
-        return free[0] & (steps[0] == self.params.safety_horizon)
+        return safety.safe_twists(free, steps, self.params)[0]
 
     def _predicted_clearance(self, es: EnvState, bodies: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """(statically free, steps clear of pedestrians, pedestrian clearance), each (C,), for twists bodies (C, 3):

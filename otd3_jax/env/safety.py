@@ -100,6 +100,12 @@ def predicted_poses(pose: jax.Array, bodies: jax.Array, params: EnvParams) -> tu
     return first, jnp.stack([q[0] for q in poses]), jnp.stack([q[1] for q in poses])
 
 
+def safe_twists(free: jax.Array, steps: jax.Array, params: EnvParams) -> jax.Array:
+    """(C,) bool: which candidates are safe, free after dt and clear for the whole safety_horizon (free,
+    steps (C,) from either source)."""
+    return free & (steps == params.safety_horizon)
+
+
 def select_twist(candidates: list[tuple[jax.Array, jax.Array]], free: jax.Array, steps: jax.Array,
                  clear: jax.Array, params: EnvParams) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """(body (3,), wheels (3,), overridden (), unsafe_kept ()): the executed twist, whichever source
@@ -112,7 +118,7 @@ def select_twist(candidates: list[tuple[jax.Array, jax.Array]], free: jax.Array,
     twist never qualifies.
     """
     body, wheels = candidates[0]
-    safe = free[0] & (steps[0] == params.safety_horizon)
+    safe = safe_twists(free, steps, params)[0]
     if params.safety_fallback == "stop":
         return jnp.where(safe, body, 0.0), jnp.where(safe, wheels, 0.0), ~safe, jnp.zeros((), bool)
     zero = jnp.zeros(3, jnp.float32)
@@ -298,15 +304,15 @@ def segment_motion(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, p
     assoc = mutual & (dist2 <= gate * gate)
     dx, dy = cx - qx[back], cy - qy[back]
     rng = jnp.sqrt((cx - pose[0]) ** 2 + (cy - pose[1]) ** 2)
-    still = CENTROID_TOL + DEADBAND_SIGMAS * np.sqrt(2.0) * range_noise(rng, params)
+    spread, lost = np.sqrt(2.0), 0.0  # One reading's deadband (scan_centroid_deadband=false).
     if params.scan_centroid_deadband:
         # The mean of n noisy returns is sqrt(n) times steadier than one reading; but a segment that
         # lost or gained beams at an end (a dropped pair, a split) shifts its centroid by about the
         # lost share of its half-width, which is no motion.
         n0, n1 = qcount[back], count
         spread = jnp.sqrt(1.0 / jnp.maximum(n0, 1.0) + 1.0 / jnp.maximum(n1, 1.0))
-        still = (CENTROID_TOL + DEADBAND_SIGMAS * spread * range_noise(rng, params)
-                 + jnp.abs(n1 - n0) / jnp.maximum(jnp.maximum(n0, n1), 1.0) * jnp.maximum(extent, qextent[back]))
+        lost = jnp.abs(n1 - n0) / jnp.maximum(jnp.maximum(n0, n1), 1.0) * jnp.maximum(extent, qextent[back])
+    still = CENTROID_TOL + DEADBAND_SIGMAS * spread * range_noise(rng, params) + lost
     moving = assoc & (dx * dx + dy * dy > still * still)
     vel = jnp.where(moving[:, None], jnp.stack([dx, dy], -1) / params.dt, 0.0)  # (K, 2)
     per_beam = vel.at[seg].get(mode="fill", fill_value=0.0)
