@@ -11,7 +11,11 @@ twist the oracle calls unsafe (what a perfect filter would have to replace); and
 the scan filter let through (misses); the goals reached; and each pedestrian collision under one
 cause (`collision_causes`: the asked twist let through, a replacement the filter judged safe and the
 oracle not, no candidate judged safe while the oracle had one, none oracle-safe either, or none
-unsafe). Keys: run_dir, scenario (eval-1 | eval-2 | eval-3; the test split's evaluation seeds are
+unsafe); and the steps where the scan filter judged none of its candidates safe (empty
+evasion sets), how often the oracle had one there (false traps), and, for those, two re-decisions
+of the same steps (`false_trap_counterfactuals`): the scan filter fed noise-free scans of the same
+states (what the sensor noise costs), and with segment motion alone (`env.scan_motion=segments`, no
+range rate), beside how often the fallback's pick was oracle-safe anyway. Keys: run_dir, scenario (eval-1 | eval-2 | eval-3; the test split's evaluation seeds are
 refused), seed (evaluation seed, 0), sensors (ideal | realistic), copies (16), steps (600);
 `env.<option>=<value>` pairs change the policy's env options for both filters (e.g.
 env.scan_centroid_deadband=true), checked before compiling. A diagnostic of the dev split: episodes
@@ -91,15 +95,30 @@ def collision_causes(ped: np.ndarray, exec_safe: np.ndarray, overridden: np.ndar
     return out
 
 
+def false_trap_counterfactuals(empty: np.ndarray, any_safe: np.ndarray, exec_safe: np.ndarray,
+                               ideal_any: np.ndarray, segments_any: np.ndarray) -> dict[str, int]:
+    """Counts of the steps (each array (T, C) bool) where the scan filter judged no candidate safe
+    (empty): `empty_sets`; of them, where some candidate was oracle-safe (any_safe): `false_traps`;
+    and of those, where the same step's candidates re-judged from noise-free scans (ideal_any) or with
+    segment motion alone (segments_any) hold a safe one, and where the executed pick was oracle-safe
+    (exec_safe): `false_traps_ideal_scans`, `false_traps_segments_only`, `false_traps_pick_safe`."""
+    trap = empty & any_safe
+    return dict(empty_sets=int(empty.sum()), false_traps=int(trap.sum()),
+                false_traps_ideal_scans=int((trap & ideal_any).sum()),
+                false_traps_segments_only=int((trap & segments_any).sum()),
+                false_traps_pick_safe=int((trap & exec_safe).sum()))
+
+
 def agreement(cfg: AgreementConfig) -> dict[str, int]:
     """Counts over seeds x copies x steps: steps, overrides, overrides the oracle would not make,
-    oracle-unsafe asked twists, those the scan filter let through, goals, and the pedestrian
-    collisions by cause (`collision_causes`, keys collision_<cause>)."""
+    oracle-unsafe asked twists, those the scan filter let through, goals, the pedestrian collisions by
+    cause (`collision_causes`, keys collision_<cause>) and the empty evasion sets
+    (`false_trap_counterfactuals`)."""
     import jax
     import jax.numpy as jnp
 
     import otd3_jax.env as E
-    from otd3_jax.env import safety
+    from otd3_jax.env import lidar, safety
     from otd3_jax.learner.config import env_kwargs, merge_overrides, validate
     from otd3_jax.learner.run import load_policy
 
@@ -111,6 +130,7 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
     kw = env_kwargs(tcfg)
     env, oracle = E.make(cfg.scenario, **kw), E.make(cfg.scenario, **dict(kw, safety_source="oracle"))
     pe = env.params
+    pe_segments = E.make(cfg.scenario, **dict(kw, scan_motion="segments")).params
     seeds = jax.tree.leaves(params)[0].shape[0] if tcfg.num_seeds > 1 else 1
 
     def judged_safe(e, b):  # Does the scan filter call twist b (3,) safe? (free and clear for the horizon)
@@ -120,9 +140,18 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
     def any_oracle_safe(e, b, w):  # Is any of the filter's candidates for twist b (3,) oracle-safe?
         return jnp.any(jnp.stack([oracle.is_safe(e, c) for c, _ in safety.candidate_twists(b, w, pe)]))
 
+    def any_scan_safe(e, b, w, ranges, prev, prm):  # Does the scan filter judge any candidate safe?
+        bodies = jnp.stack([c for c, _ in safety.candidate_twists(b, w, pe)])
+        free, steps, _ = safety.scan_clearance(ranges, prev, e.pose, e.pose_prev, bodies, prm)
+        return jnp.any(safety.safe_twists(free, steps, prm))
+
+    def true_scan(e):  # The noise-free scan of e's state (the counterfactual: this diagnostic reads the truth).
+        return lidar.scan(e.scene, e.pose[:2], e.pose[2], pe.num_beams, pe.max_range, e.peds, pe.ped_radius)
+
     @jax.jit
     def rollout(p, key):
-        def body(st, _):
+        def body(carry, _):
+            st, true_prev = carry
             action = policy(p, st.obs)
             es = st.pipeline_state
             twist, wheels = jax.vmap(env.executed_twist)(es, action)  # The twist this step executes (latency).
@@ -132,24 +161,34 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
             any_safe = jax.vmap(any_oracle_safe)(es, twist, wheels)
             # Whether the source judged the executed twist safe (env.safety_source=oracle: the oracle itself).
             judged = jax.vmap(judged_safe)(es, executed) if pe.safety_source == "scan" else exec_safe
+            true_now = jax.vmap(true_scan)(es)
+            scan_any = lambda r, q, prm: jax.vmap(  # noqa: E731
+                lambda *a: any_scan_safe(*a, prm))(es, twist, wheels, r, q)
+            sets = (~scan_any(es.lidar, es.scan_prev, pe), scan_any(true_now, true_prev, pe),
+                    scan_any(es.lidar, es.scan_prev, pe_segments))
             nxt = env.step_batch(st, action)
-            return nxt, (nxt.metrics["overrides"] > 0.5, safe, exec_safe, any_safe, judged,
-                         nxt.metrics["ped_collisions"] > 0.5, nxt.metrics["goals"] > 0.5)
+            # A respawn's scan history restarts standing (NavEnv._sense): so does the true one.
+            respawned = (nxt.metrics["ped_collisions"] + nxt.metrics["static_collisions"]) > 0.5
+            true_next = jnp.where(respawned[:, None], jax.vmap(true_scan)(nxt.pipeline_state), true_now)
+            return (nxt, true_next), (nxt.metrics["overrides"] > 0.5, safe, exec_safe, any_safe, judged,
+                                      nxt.metrics["ped_collisions"] > 0.5, nxt.metrics["goals"] > 0.5, *sets)
 
         st = jax.vmap(env.reset)(jax.random.split(key, cfg.copies))
-        return jax.lax.scan(body, st, None, length=cfg.steps)[1]
+        true0 = jax.vmap(true_scan)(st.pipeline_state)
+        return jax.lax.scan(body, (st, true0), None, length=cfg.steps)[1]
 
-    out = dict(steps=0, overrides=0, false_alarms=0, oracle_unsafe=0, misses=0, goals=0,
-               **{f"collision_{k}": 0 for k in CAUSES})
+    out: dict[str, int] = {}
     for s in range(seeds):
         p = jax.tree.map(lambda x: x[s], params) if tcfg.num_seeds > 1 else params
         runs = rollout(p, jax.random.PRNGKey(cfg.seed))
-        ov, safe, exec_safe, any_safe, judged, ped, goals = (np.asarray(x) for x in runs)
+        ov, safe, exec_safe, any_safe, judged, ped, goals, empty, ideal_any, segments_any = (
+            np.asarray(x) for x in runs)
         causes = collision_causes(ped, exec_safe, ov, judged, any_safe)
         for k, v in dict(steps=ov.size, overrides=ov.sum(), false_alarms=(ov & safe).sum(),
                          oracle_unsafe=(~safe).sum(), misses=(~ov & ~safe).sum(), goals=goals.sum(),
-                         **{f"collision_{k}": n for k, n in causes.items()}).items():
-            out[k] += int(v)
+                         **{f"collision_{k}": n for k, n in causes.items()},
+                         **false_trap_counterfactuals(empty, any_safe, exec_safe, ideal_any, segments_any)).items():
+            out[k] = out.get(k, 0) + int(v)
     return out
 
 
@@ -166,6 +205,13 @@ def main(argv: list[str] | None = None) -> int:
               f"(misses) {share(c['misses'], c['oracle_unsafe']):.3f}")
         print(f"{c['goals']} goals; pedestrian collisions by the first oracle-unsafe executed twist of the "
               f"{WINDOW} steps up to each: " + ", ".join(f"{k} {c['collision_' + k]}" for k in CAUSES))
+        traps = c["false_traps"]
+        print(f"no candidate judged safe at {share(c['empty_sets'], c['steps']):.4f} of the steps, of them the oracle "
+              f"had a safe one at {share(traps, c['empty_sets']):.3f} (false traps); of the {traps} false traps, "
+              f"a candidate is judged safe from noise-free scans of the same states at "
+              f"{share(c['false_traps_ideal_scans'], traps):.3f}, with segment motion alone (no range rate) at "
+              f"{share(c['false_traps_segments_only'], traps):.3f}; the fallback's pick was oracle-safe at "
+              f"{share(c['false_traps_pick_safe'], traps):.3f}")
         return 0
 
     return main_of(body, argv, __doc__)

@@ -43,6 +43,19 @@ def test_collision_causes_reads_the_first_unsafe_step_of_each_window():
     assert got == dict(missed=1, wrong_pick=1, false_trap=1, trapped=1, oracle_safe=1)
 
 
+def test_false_trap_counterfactuals_count_only_false_traps():
+    """Counterfactual re-decisions and the pick's safety count only where the set was empty and the
+    oracle had a safe candidate."""
+    empty = np.array([[True, True, True, False]])
+    any_safe = np.array([[True, True, False, True]])
+    ideal = np.array([[True, False, True, True]])  # Step 2 is a true trap, step 3 not empty: neither counts.
+    segments = np.array([[False, True, True, True]])
+    pick = np.array([[False, True, True, True]])
+    got = filter_agreement.false_trap_counterfactuals(empty, any_safe, pick, ideal, segments)
+    assert got == dict(empty_sets=3, false_traps=2, false_traps_ideal_scans=1, false_traps_segments_only=1,
+                       false_traps_pick_safe=1)
+
+
 @pytest.mark.slow
 def test_tiny_run_counts_are_consistent():
     c = filter_agreement.agreement(filter_agreement.parse([f"run_dir={FIELD}", "copies=4", "steps=30"]))
@@ -53,3 +66,6 @@ def test_tiny_run_counts_are_consistent():
     assert c["overrides"] - c["false_alarms"] == c["oracle_unsafe"] - c["misses"]
     assert 0 <= sum(c[f"collision_{k}"] for k in filter_agreement.CAUSES) <= c["steps"]
     assert 0 <= c["goals"] <= c["steps"]
+    assert 0 <= c["false_traps"] <= c["empty_sets"] <= c["steps"]
+    for k in ("false_traps_ideal_scans", "false_traps_segments_only", "false_traps_pick_safe"):
+        assert 0 <= c[k] <= c["false_traps"]
