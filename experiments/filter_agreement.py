@@ -11,14 +11,14 @@ twist the oracle calls unsafe (what a perfect filter would have to replace); and
 the scan filter let through (misses); the goals reached; and each pedestrian collision under one
 cause (`collision_causes`: the asked twist let through, a replacement the filter judged safe and the
 oracle not, no candidate judged safe while the oracle had one, none oracle-safe either, or none
-unsafe); and the steps where the scan filter judged none of its candidates safe (empty
-evasion sets), how often the oracle had one there (false traps), and, for those, two re-decisions
-of the same steps (`false_trap_counterfactuals`): the scan filter fed noise-free scans of the same
-states (what the sensor noise costs), and with segment motion alone (`env.scan_motion=segments`, no
-range rate), beside how often the fallback's pick was oracle-safe anyway. Keys: run_dir, scenario (eval-1 | eval-2 | eval-3; the test split's evaluation seeds are
-refused), seed (evaluation seed, 0), sensors (ideal | realistic), copies (16), steps (600);
-`env.<option>=<value>` pairs change the policy's env options for both filters (e.g.
-env.scan_centroid_deadband=true), checked before compiling. A diagnostic of the dev split: episodes
+unsafe); and the steps where the scan filter judged none of its candidates safe (empty evasion
+sets), how often the oracle had one there (false traps), and, for those, two re-decisions of the same
+steps (`false_trap_counterfactuals`): the scan filter fed noise-free scans of the same states (what
+the sensor noise costs), and with segment motion alone (`env.scan_motion=segments`, no range rate),
+beside how often the fallback's pick was oracle-safe anyway. Keys: run_dir, scenario (eval-1 |
+eval-2 | eval-3; the test split's evaluation seeds are refused), seed (evaluation seed, 0), sensors
+(ideal | realistic), copies (16), steps (600); `env.<option>=<value>` pairs change the policy's env
+options for both filters (e.g. env.scan_centroid_deadband=true), checked before compiling. A diagnostic of the dev split: episodes
 auto-reset, nothing is pooled by attempt.
 """
 
