@@ -18,8 +18,8 @@ the sensor noise costs), and with segment motion alone (`env.scan_motion=segment
 beside how often the fallback's pick was oracle-safe anyway. Keys: run_dir, scenario (eval-1 |
 eval-2 | eval-3; the test split's evaluation seeds are refused), seed (evaluation seed, 0), sensors
 (ideal | realistic), copies (16), steps (600); `env.<option>=<value>` pairs change the policy's env
-options for both filters (e.g. env.scan_centroid_deadband=true), checked before compiling. A diagnostic of the dev split: episodes
-auto-reset, nothing is pooled by attempt.
+options for both filters (e.g. env.scan_centroid_deadband=true), checked before compiling. A
+diagnostic of the dev split: episodes auto-reset, nothing is pooled by attempt.
 """
 
 from __future__ import annotations
@@ -137,12 +137,15 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
         free, steps, _ = safety.scan_clearance(e.lidar, e.scan_prev, e.pose, e.pose_prev, b[None], pe)
         return safety.safe_twists(free, steps, pe)[0]
 
-    def any_oracle_safe(e, b, w):  # Is any of the filter's candidates for twist b (3,) oracle-safe?
-        return jnp.any(jnp.stack([oracle.is_safe(e, c) for c, _ in safety.candidate_twists(b, w, pe)]))
+    def candidates(b, w):  # (C, 3) the filter's candidate body twists for twist b (3,), wheels w (3,).
+        return jnp.stack([c for c, _ in safety.candidate_twists(b, w, pe)])
+
+    def any_oracle_safe(e, b, w):  # Is any candidate oracle-safe? (all in one query, as the filter asks)
+        free, steps, _ = oracle._predicted_clearance(e, candidates(b, w))
+        return jnp.any(safety.safe_twists(free, steps, pe))
 
     def any_scan_safe(e, b, w, ranges, prev, prm):  # Does the scan filter judge any candidate safe?
-        bodies = jnp.stack([c for c, _ in safety.candidate_twists(b, w, pe)])
-        free, steps, _ = safety.scan_clearance(ranges, prev, e.pose, e.pose_prev, bodies, prm)
+        free, steps, _ = safety.scan_clearance(ranges, prev, e.pose, e.pose_prev, candidates(b, w), prm)
         return jnp.any(safety.safe_twists(free, steps, prm))
 
     def true_scan(e):  # The noise-free scan of e's state (the counterfactual: this diagnostic reads the truth).
