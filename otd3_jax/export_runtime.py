@@ -345,7 +345,8 @@ class ScanFilter:
         ox, oy = cx - pose[0], cy - pose[1]
         push = g["depth"] / np.maximum(np.sqrt(ox * ox + oy * oy), 1e-3)
         cx, cy = cx + push * ox, cy + push * oy
-        cand = (count >= g["min_beams"]) & (far2 <= g["max_radius"] ** 2) & ~occluded
+        # "occluded" false or absent (exports before 2026-12-24): foreground segments only.
+        cand = (count >= g["min_beams"]) & (far2 <= g["max_radius"] ** 2) & (~occluded | g.get("occluded", False))
         return seg, cx, cy, cand, count, np.sqrt(far2)
 
     def segment_motion(self, ranges, prev, pose, prev_pose) -> tuple[np.ndarray, np.ndarray]:

@@ -10,6 +10,7 @@ rollout. Regenerate it when a change is meant to alter rollouts:
     python tests/test_export.py --write
 """
 
+import dataclasses
 import functools
 import importlib.util
 import json
@@ -292,22 +293,23 @@ def test_exported_stack_with_the_scan_filter_equals_the_jax_stack(scan_rollout, 
         pol.command(pol(r["obs"][0]))
 
 
-@pytest.mark.parametrize("centroid", [False, True])
-def test_exported_scan_filter_equals_the_jax_filter_with_realistic_sensors(centroid, scan_rollout, tmp_path):
+@pytest.mark.parametrize("centroid,occluded", [(False, False), (True, False), (True, True)])
+def test_exported_scan_filter_equals_the_jax_filter_with_realistic_sensors(centroid, occluded, scan_rollout, tmp_path):
     """With env.sensors=realistic (range-noise deadband, second-nearest sector ranges; with and without
-    env.scan_centroid_deadband) the NumPy filter gives the JAX filter's twist within 1e-5 on the recorded
+    env.scan_centroid_deadband and env.scan_occluded_segments) the NumPy filter gives the JAX filter's twist within 1e-5 on the recorded
     inputs read through the realistic sensor model (noise, dropped and spurious beams), and overrides
     exactly where it does."""
     from otd3_jax.env import safety, sensors
 
     overrides = ("env.safety_source=scan", "env.sensors=realistic",
-                 f"env.scan_centroid_deadband={str(centroid).lower()}")
+                 f"env.scan_centroid_deadband={str(centroid).lower()}", f"env.scan_occluded_segments={str(occluded).lower()}")
     r = scan_rollout
     ex = export.load(os.path.join(PRETRAINED, SCAN_POLICY[0]), 0, overrides)
     npz, _, _ = export.write_numpy(ex, str(tmp_path / "plus.npz"))
     pol = _runtime(str(tmp_path)).Policy.load(npz)
     assert pol.metadata["env"]["scan_filter"]["range_noise"] == [sensors.RANGE_STD, sensors.RANGE_REL]
     assert pol.metadata["env"]["scan_filter"]["segment"]["centroid_noise"] is centroid
+    assert pol.metadata["env"]["scan_filter"]["segment"]["occluded"] is occluded
     p = export.env_params(C.validate(C.merge_overrides(policy_config(os.path.join(PRETRAINED, SCAN_POLICY[0])),
                                                        list(overrides))))
     levels = jnp.asarray(sensors.NOMINAL)
@@ -341,6 +343,11 @@ def test_exported_scan_filter_equals_the_jax_filter_with_realistic_sensors(centr
     np.testing.assert_allclose(np.asarray(got)[~ties], jax_body[~ties], rtol=0, atol=TOL)
     np.testing.assert_array_equal(np.asarray(over), jax_over)
     assert 0 < jax_over.sum() < m  # The filter acted, and not everywhere.
+    if occluded:  # The option reaches these inputs: it associates returns the default leaves standing.
+        def tracked(q_):
+            return int(jax.jit(jax.vmap(lambda rg, pr, q, qp: safety.segment_motion(rg, pr, q, qp, q_)[1]))(
+                ranges, prev, r["pose"], r["prev_pose"]).sum())
+        assert tracked(p) > tracked(dataclasses.replace(p, scan_occluded_segments=False))
 
 
 @pytest.mark.slow  # Default-suite budget (issue 17): an env program of its own; -m slow runs it.

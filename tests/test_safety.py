@@ -282,12 +282,14 @@ def test_pedestrian_crossing_in_front_is_predicted_and_avoided():
         assert not bool(still)  # Standing there, it is no danger to the twist: the override is the motion's.
 
 
-@pytest.mark.parametrize("sensors_", ["ideal", "realistic"])
-def test_static_walls_and_a_post_are_not_read_as_moving(sensors_):
+@pytest.mark.parametrize("sensors_,occluded", [("ideal", False), ("realistic", False), ("realistic", True)])
+def test_static_walls_and_a_post_are_not_read_as_moving(sensors_, occluded):
     """A robot driving and turning past the arena's corner and a 0.2 m post, 20 pairs of scans taken
     0.125 m and 0.1 rad apart (realistic: each reading noisy, with dropped and spurious beams): no return
-    gets a velocity, although the walls' returns slide along them and the post is a small segment."""
-    p = make("eval-2", **SCAN, sensors=sensors_, scan_motion="segments").params
+    gets a velocity, although the walls' returns slide along them and the post is a small segment (and,
+    with env.scan_occluded_segments, the wall pieces the post cuts out may move)."""
+    p = dataclasses.replace(make("eval-2", **SCAN, sensors=sensors_, scan_motion="segments").params,
+                            scan_centroid_deadband=occluded, scan_occluded_segments=occluded)
     rng = np.random.default_rng(0)
     moved, candidates = 0, 0
     for i in range(20):
@@ -338,6 +340,33 @@ def test_a_slow_walker_is_seen_moving_with_the_centroid_deadband(centroid):
     near = scan_of_discs(p, q, [(5.0, 4.0, 0.25)])
     standing = vel(realistic_readings(near, p, 200, 0), realistic_readings(near, p, 200, 100_000))
     assert int(jnp.sum(jnp.any(standing != 0.0, axis=(1, 2)))) <= (0 if centroid else 5)
+
+
+@pytest.mark.parametrize("occluded", [False, True])
+def test_a_walker_partly_hidden_by_another_is_seen_moving_with_occluded_segments(occluded):
+    """A walker 2 m ahead, a third of it hidden behind a standing one 1 m ahead, walking at the robot at
+    0.5 m/s, 200 pairs of realistic readings (with env.scan_centroid_deadband): foreground segments only
+    (the default) read it as standing, not associated; with env.scan_occluded_segments its returns move
+    at -0.25 to -0.8 m/s along x in nine pairs of ten. Both standing, it never moves."""
+    p = dataclasses.replace(make("eval-2", sensors="realistic", **SCAN, scan_motion="segments").params,
+                            scan_centroid_deadband=True, scan_occluded_segments=occluded)
+    q = jnp.array([4.0, 4.0, 0.0])
+    front, behind, nearer = (5.0, 4.15, 0.25), (6.0, 3.75, 0.25), (6.0 - 0.5 * p.dt, 3.75, 0.25)
+    prev, now = scan_of_discs(p, q, [front, behind]), scan_of_discs(p, q, [front, nearer])
+    ang = q[2] + jnp.asarray(lidar.beam_angles(p.num_beams), jnp.float32)
+    on_b = np.asarray((q[0] + now * jnp.cos(ang) - nearer[0]) ** 2 + (q[1] + now * jnp.sin(ang) - nearer[1]) ** 2
+                      <= 0.3 ** 2)
+    assert 6 <= on_b.sum() <= 12  # Its visible part: a third of it is behind the front walker.
+    motion = jax.jit(jax.vmap(lambda a, b: safety.segment_motion(a, b, q, q, p)))
+    vel, assoc = motion(realistic_readings(now, p, 200, 0), realistic_readings(prev, p, 200, 100_000))
+    vx = np.asarray(vel)[:, on_b, 0].min(axis=1)
+    seen, tracked = float(np.mean((vx < -0.25) & (vx > -0.8))), float(np.asarray(assoc)[:, on_b].any(axis=1).mean())
+    if occluded:
+        assert seen >= 0.9 and tracked >= 0.9
+    else:  # A dropped beam at the hidden end now and then makes it look like a foreground segment.
+        assert seen <= 0.05 and tracked <= 0.1
+    standing, _ = motion(realistic_readings(prev, p, 200, 0), realistic_readings(prev, p, 200, 100_000))
+    assert int(jnp.sum(jnp.any(standing != 0.0, axis=(1, 2)))) == 0
 
 
 def test_segments_wrap_around_the_ring_and_keep_fixed_shapes():

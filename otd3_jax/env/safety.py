@@ -251,6 +251,8 @@ def segments(ranges: jax.Array, pose: jax.Array, params: EnvParams) -> Segments:
     candidate for motion when it has SEG_MIN_BEAMS beams or more, lies within SEG_MAX_RADIUS of its
     centroid and is in the foreground: neither end borders a nearer return (a wall piece cut out by an
     occluding walker or seen at grazing incidence borders one; a walker in front of a wall does not).
+    With `scan_occluded_segments` the foreground test is dropped: a walker partly hidden by another is
+    a candidate too (its centroid shifts as it is uncovered, the shift `scan_centroid_deadband` allows for).
     """
     n, rmax, k = params.num_beams, params.max_range, MAX_SEGMENTS
     r, hit, over = bridged(ranges, params)
@@ -277,7 +279,7 @@ def segments(ranges: jax.Array, pose: jax.Array, params: EnvParams) -> Segments:
     ox, oy = cx - pose[0], cy - pose[1]
     push = SEG_DEPTH / jnp.maximum(jnp.sqrt(ox * ox + oy * oy), 1e-3)
     cx, cy = cx + push * ox, cy + push * oy  # The object's centre, behind its visible arc.
-    candidate = (count >= SEG_MIN_BEAMS) & (far2 <= SEG_MAX_RADIUS ** 2) & ~occluded
+    candidate = (count >= SEG_MIN_BEAMS) & (far2 <= SEG_MAX_RADIUS ** 2) & (~occluded | params.scan_occluded_segments)
     return Segments(seg, cx, cy, candidate, count, jnp.sqrt(jnp.maximum(far2, 0.0)))  # An empty segment's max: -inf.
 
 
