@@ -87,13 +87,13 @@ class EnvParams:
     scan_despike: bool = True
     # Realistic sensors: a segment's centroid counts as moving beyond the deadband of the mean of its
     # returns (sigma / sqrt(beams), plus the shift of beams lost at an end), not of one reading's, which
-    # reads walkers slower than ~0.5 m/s at 2 m as standing. Off by default: on the dev split it lets
-    # through a third fewer unsafe twists and moves no success rate (docs/experiments.md, 2026-12-23).
-    scan_centroid_deadband: bool = False
+    # reads walkers slower than ~0.5 m/s at 2 m as standing. On by default since 2026-12-24, with the
+    # next option (chosen together on the dev split, docs/experiments.md); false: the filter before.
+    scan_centroid_deadband: bool = True
     # Segment motion also for segments an end of which borders a nearer return (a walker partly hidden
     # by another, or behind a corner), not only for foreground ones: they were a third of the walker
-    # returns left without a velocity (docs/experiments.md, 2026-12-24). Off: only foreground segments.
-    scan_occluded_segments: bool = False
+    # returns left without a velocity (docs/experiments.md, 2026-12-24). False: foreground segments only.
+    scan_occluded_segments: bool = True
     # Realistic sensors: also observe the action commanded at the last step, which the base executes at
     # this one (`EnvState.pending`; a robot knows what it sent). Without it the latency hides from the
     # learner which action a step's outcome belongs to.

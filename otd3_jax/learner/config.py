@@ -50,8 +50,8 @@ class EnvConfig:
     sensors: str = "ideal"  # D14 ideal | realistic (noise, dropped and spurious beams, latency; `env.sensors`).
     sensor_randomize: bool = False  # realistic: noise levels drawn in [0, 2 x nominal] at every respawn.
     scan_despike: bool = True  # realistic: the scan filter bridges single-beam outliers first (`env.safety`).
-    scan_centroid_deadband: bool = False  # realistic: segment motion's deadband is its centroid's noise (`env.safety`).
-    scan_occluded_segments: bool = False  # scan: segments partly hidden by a nearer return may move too (`env.safety`).
+    scan_centroid_deadband: bool = True  # realistic: segment motion's deadband is its centroid's noise (`env.safety`).
+    scan_occluded_segments: bool = True  # scan: segments partly hidden by a nearer return may move too (`env.safety`).
     observe_pending: bool = False  # realistic: the last commanded action (executed next) is observed too.
     # Not in the paper: observe and follow the direction of a free path to the goal (a geodesic field
     # over a path_grid^2 grid of the static map, `otd3_jax.env.planner`). Needs her.strategy=none.
