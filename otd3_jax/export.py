@@ -155,7 +155,8 @@ def metadata(cfg: config.TrainConfig, hidden: list[int], source: dict) -> dict:
                             "tolerance": safety.TOLERANCE, "evade_directions": safety.EVADE_DIRECTIONS,
                             "deadband_sigmas": safety.DEADBAND_SIGMAS, "rate_order": safety.rate_order(p),
                             "range_noise": [float(v) for v in safety.range_noise_spec(p)],
-                            "motion": p.scan_motion, "despike": p.despikes_scans, "segment": {
+                            "motion": p.scan_motion, "despike": p.despikes_scans, "half_beam_sectors": True,
+                            "segment": {
                                 "jump": safety.SEG_JUMP, "min_beams": safety.SEG_MIN_BEAMS,
                                 "max_radius": safety.SEG_MAX_RADIUS, "max_segments": safety.MAX_SEGMENTS,
                                 "centroid_tol": safety.CENTROID_TOL, "depth": safety.SEG_DEPTH,

@@ -303,6 +303,7 @@ class ScanFilter:
         self.motion_model = sf.get("motion", "rate")
         self.seg = sf.get("segment", {})
         self.despike = bool(sf.get("despike", False))  # Exports before 2026-12-18's despike: none.
+        self.half_beam = bool(sf.get("half_beam_sectors", False))
 
     def _jump(self, r) -> np.ndarray:
         """`safety.segment_jump`: the range difference that separates two surfaces near range r."""
@@ -384,7 +385,9 @@ class ScanFilter:
         dx, dy = wx - pose[0], wy - pose[1]
         lx, ly = c * dx + s * dy, c * dy - s * dx
         rho = np.sqrt(lx * lx + ly * ly)
-        sector = np.minimum(np.floor((np.arctan2(ly, lx) % (2.0 * np.pi)) * (self.sectors / (2.0 * np.pi))),
+        # Sectors span their beams +- half a beam (exports since 2026-12-24; before: from the first beam on).
+        shift = np.pi / self.n if self.half_beam else 0.0
+        sector = np.minimum(np.floor(((np.arctan2(ly, lx) + shift) % (2.0 * np.pi)) * (self.sectors / (2.0 * np.pi))),
                             self.sectors - 1).astype(int)
         member = (sector[None, :] == np.arange(self.sectors)[:, None]) & hit[None, :]
         return self._nearest(np.broadcast_to(rho[None, :], member.shape), member)

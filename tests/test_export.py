@@ -220,7 +220,7 @@ SCAN_FILE = os.path.join(ROOT, "tests", "golden", "scan_filter_rollout.npz")
 SCAN_POLICY = ("otd3-plus", ("env.safety_source=scan",))  # Trained with the oracle filter, run with the scan's.
 
 
-def make_scan_rollout(copies: int = 12, steps: int = 30) -> dict:
+def make_scan_rollout(copies: int = 12, steps: int = 60) -> dict:
     """pretrained/otd3-plus (seed 0) in eval-3 with env.safety_source=scan: per step and copy the observation,
     the filter's inputs (scan, previous scan, their poses) and the twist the env executed (the JAX stack)."""
     from otd3_jax.env import safety
@@ -254,14 +254,14 @@ def make_scan_rollout(copies: int = 12, steps: int = 30) -> dict:
 
 @pytest.fixture(scope="module")
 def scan_rollout():
-    """The committed `make_scan_rollout` (360 rows)."""
+    """The committed `make_scan_rollout` (720 rows)."""
     with np.load(SCAN_FILE, allow_pickle=False) as f:
         return {k: f[k] for k in f.files}
 
 
 def test_exported_stack_with_the_scan_filter_equals_the_jax_stack(scan_rollout, tmp_path):
     """The NumPy runner's observation -> action -> Policy.command(ranges, pose) executes, within 1e-5,
-    the twist the env executed on a recorded otd3-plus rollout with the scan filter (360 steps, some of
+    the twist the env executed on a recorded otd3-plus rollout with the scan filter (720 steps, some of
     them overridden); and the committed twists are what the JAX filter gives for the recorded inputs."""
     from otd3_jax.env import safety
 
@@ -296,8 +296,8 @@ def test_exported_stack_with_the_scan_filter_equals_the_jax_stack(scan_rollout, 
 @pytest.mark.parametrize("centroid,occluded", [(False, False), (True, False), (True, True)])
 def test_exported_scan_filter_equals_the_jax_filter_with_realistic_sensors(centroid, occluded, scan_rollout, tmp_path):
     """With env.sensors=realistic (range-noise deadband, second-nearest sector ranges; with and without
-    env.scan_centroid_deadband and env.scan_occluded_segments) the NumPy filter gives the JAX filter's twist within 1e-5 on the recorded
-    inputs read through the realistic sensor model (noise, dropped and spurious beams), and overrides
+    env.scan_centroid_deadband and env.scan_occluded_segments) the NumPy filter gives the JAX filter's
+    twist within 1e-5 on the recorded inputs read through the realistic sensor model (noise, dropped and spurious beams), and overrides
     exactly where it does."""
     from otd3_jax.env import safety, sensors
 
@@ -338,10 +338,23 @@ def test_exported_scan_filter_equals_the_jax_filter_with_realistic_sensors(centr
         top = jnp.sort(jnp.where(steps == jnp.max(steps), clear, -1e6))
         return jax.lax.abs(top[-1] - top[-2]) < 1e-5
 
+    # So are rows where the previous scan's sectors differ: a return moved into the current frame on a
+    # sector boundary (a beam every 9 degrees, when the robot stood) is pooled by float32 or float64
+    # rounding into one sector or the next, and the range rates differ.
+    def before(pr, q, qp):
+        return safety.previous_in_frame(safety.bridged(pr, p)[0], qp, q, p)
+
+    filt = _runtime(str(tmp_path)).ScanFilter(pol.metadata)
+    numpy_before = np.stack([filt._previous_in_frame(filt.bridged(prev[i].astype(np.float64))[0],
+                                                     r["prev_pose"][i].astype(np.float64),
+                                                     r["pose"][i].astype(np.float64)) for i in range(m)])
+    sector_ties = np.abs(np.asarray(jax.jit(jax.vmap(before))(prev, r["pose"], r["prev_pose"])) - numpy_before).max(
+        axis=(1, 2)) > 1e-4
     ties = np.asarray(jax.jit(jax.vmap(tie))(jnp.asarray(acts), ranges, prev, r["pose"], r["prev_pose"])) & jax_over
-    assert ties.sum() <= 3
+    ties |= sector_ties
+    assert ties.sum() <= 4
     np.testing.assert_allclose(np.asarray(got)[~ties], jax_body[~ties], rtol=0, atol=TOL)
-    np.testing.assert_array_equal(np.asarray(over), jax_over)
+    np.testing.assert_array_equal(np.asarray(over)[~sector_ties], jax_over[~sector_ties])
     assert 0 < jax_over.sum() < m  # The filter acted, and not everywhere.
     if occluded:  # The option reaches these inputs: it associates returns the default leaves standing.
         def tracked(q_):

@@ -369,6 +369,20 @@ def test_a_walker_partly_hidden_by_another_is_seen_moving_with_occluded_segments
     assert int(jnp.sum(jnp.any(standing != 0.0, axis=(1, 2)))) == 0
 
 
+def test_a_standing_robots_previous_scan_pools_into_the_current_scans_sectors():
+    """Robot standing (the same pose for both scans) at 50 headings: the previous scan moved into the current
+    frame pools each return into its own beam's sector, as the current scan's consecutive beams do, so its
+    sectors' nearest returns are the current ones exactly (before the half-beam span, every 9th beam lay on a
+    boundary and float32 put some of them in the sector before)."""
+    p = make("eval-2", sensors="realistic", **SCAN).params
+    s_count, k = safety.sectors(p), safety.rate_order(p)
+    r = realistic_readings(scan_of_discs(p, jnp.array([4.0, 4.0, 0.0]), [(5.0, 4.2, 0.25), (3.1, 3.0, 0.25)]), p, 1, 0)[0]
+    own = safety.nearest(r.reshape(s_count, -1), jnp.ones((s_count, p.num_beams // s_count), bool), p.max_range, k)
+    pooled = jax.jit(jax.vmap(lambda h: safety.previous_in_frame(r, jnp.array([4.0, 4.0, h]), jnp.array([4.0, 4.0, h]), p)))(
+        jnp.linspace(-np.pi, np.pi, 50))
+    np.testing.assert_allclose(np.asarray(pooled), np.broadcast_to(np.asarray(own), pooled.shape), atol=1e-5)
+
+
 def test_segments_wrap_around_the_ring_and_keep_fixed_shapes():
     """A walker straight ahead is hit by the last and the first beams: one segment, not two, its centre
     found; the arrays have MAX_SEGMENTS rows whatever the scan."""

@@ -167,7 +167,10 @@ def previous_in_frame(prev_ranges: jax.Array, prev_pose: jax.Array, pose: jax.Ar
     """The previous scan (num_beams,) taken at prev_pose (3,), seen from `pose` (3,): its returns moved
     into the current robot frame and pooled into `sectors(params)` sectors: the rate_order(params)
     nearest returns of each, (S, rate_order) m ascending (max_range where none falls; dropped beams
-    are no return)."""
+    are no return). A sector spans its beams' bearings +- half a beam, as the current scan's sectors
+    (consecutive beams) do: a standing robot's previous returns then fall in their own beam's sector
+    whatever the rounding, not on a boundary (every sectors-th beam was, and float32 put some of them
+    in the sector before)."""
     n, s_count, rmax = params.num_beams, sectors(params), params.max_range
     ang = jnp.asarray(lidar.beam_angles(n), jnp.float32)
     hit = prev_ranges < rmax
@@ -177,7 +180,7 @@ def previous_in_frame(prev_ranges: jax.Array, prev_pose: jax.Array, pose: jax.Ar
     dx, dy = wx - pose[0], wy - pose[1]
     lx, ly = c * dx + s * dy, c * dy - s * dx
     rho = jnp.sqrt(lx * lx + ly * ly)
-    bearing = jnp.arctan2(ly, lx) % (2.0 * np.pi)
+    bearing = (jnp.arctan2(ly, lx) + np.pi / n) % (2.0 * np.pi)
     sector = jnp.minimum(jnp.floor(bearing * (s_count / (2.0 * np.pi))).astype(jnp.int32), s_count - 1)
     member = (sector[None, :] == jnp.arange(s_count, dtype=jnp.int32)[:, None]) & hit[None, :]  # (S, num_beams)
     return nearest(jnp.broadcast_to(rho[None, :], member.shape), member, rmax, rate_order(params))
