@@ -297,12 +297,13 @@ def test_exported_stack_with_the_scan_filter_equals_the_jax_stack(scan_rollout, 
 def test_exported_scan_filter_equals_the_jax_filter_with_realistic_sensors(centroid, occluded, scan_rollout, tmp_path):
     """With env.sensors=realistic (range-noise deadband, second-nearest sector ranges; with and without
     env.scan_centroid_deadband and env.scan_occluded_segments) the NumPy filter gives the JAX filter's
-    twist within 1e-5 on the recorded inputs read through the realistic sensor model (noise, dropped and spurious beams), and overrides
-    exactly where it does."""
+    twist within 1e-5 on the recorded inputs read through the realistic sensor model (noise, dropped and
+    spurious beams), and overrides exactly where it does."""
     from otd3_jax.env import safety, sensors
 
     overrides = ("env.safety_source=scan", "env.sensors=realistic",
-                 f"env.scan_centroid_deadband={str(centroid).lower()}", f"env.scan_occluded_segments={str(occluded).lower()}")
+                 f"env.scan_centroid_deadband={str(centroid).lower()}",
+                 f"env.scan_occluded_segments={str(occluded).lower()}")
     r = scan_rollout
     ex = export.load(os.path.join(PRETRAINED, SCAN_POLICY[0]), 0, overrides)
     npz, _, _ = export.write_numpy(ex, str(tmp_path / "plus.npz"))

@@ -376,10 +376,13 @@ def test_a_standing_robots_previous_scan_pools_into_the_current_scans_sectors():
     boundary and float32 put some of them in the sector before)."""
     p = make("eval-2", sensors="realistic", **SCAN).params
     s_count, k = safety.sectors(p), safety.rate_order(p)
-    r = realistic_readings(scan_of_discs(p, jnp.array([4.0, 4.0, 0.0]), [(5.0, 4.2, 0.25), (3.1, 3.0, 0.25)]), p, 1, 0)[0]
+    discs = [(5.0, 4.2, 0.25), (3.1, 3.0, 0.25)]
+    r = realistic_readings(scan_of_discs(p, jnp.array([4.0, 4.0, 0.0]), discs), p, 1, 0)[0]
     own = safety.nearest(r.reshape(s_count, -1), jnp.ones((s_count, p.num_beams // s_count), bool), p.max_range, k)
-    pooled = jax.jit(jax.vmap(lambda h: safety.previous_in_frame(r, jnp.array([4.0, 4.0, h]), jnp.array([4.0, 4.0, h]), p)))(
-        jnp.linspace(-np.pi, np.pi, 50))
+    def pool(h):  # The same pose for both scans.
+        return safety.previous_in_frame(r, jnp.array([4.0, 4.0, h]), jnp.array([4.0, 4.0, h]), p)
+
+    pooled = jax.jit(jax.vmap(pool))(jnp.linspace(-np.pi, np.pi, 50))
     np.testing.assert_allclose(np.asarray(pooled), np.broadcast_to(np.asarray(own), pooled.shape), atol=1e-5)
 
 

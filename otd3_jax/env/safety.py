@@ -169,8 +169,8 @@ def previous_in_frame(prev_ranges: jax.Array, prev_pose: jax.Array, pose: jax.Ar
     nearest returns of each, (S, rate_order) m ascending (max_range where none falls; dropped beams
     are no return). A sector spans its beams' bearings +- half a beam, as the current scan's sectors
     (consecutive beams) do: a standing robot's previous returns then fall in their own beam's sector
-    whatever the rounding, not on a boundary (every sectors-th beam was, and float32 put some of them
-    in the sector before)."""
+    whatever the rounding, not on a boundary (every num_beams / sectors-th beam was, and float32 put
+    some of them in the sector before)."""
     n, s_count, rmax = params.num_beams, sectors(params), params.max_range
     ang = jnp.asarray(lidar.beam_angles(n), jnp.float32)
     hit = prev_ranges < rmax
