@@ -133,9 +133,12 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
     pe_segments = E.make(cfg.scenario, **dict(kw, scan_motion="segments")).params
     seeds = jax.tree.leaves(params)[0].shape[0] if tcfg.num_seeds > 1 else 1
 
+    def scan_safe(e, bodies, ranges, prev, prm):  # (C,) does the scan filter call each of bodies (C, 3) safe?
+        free, steps, _ = safety.scan_clearance(ranges, prev, e.pose, e.pose_prev, bodies, prm)
+        return safety.safe_twists(free, steps, prm)
+
     def judged_safe(e, b):  # Does the scan filter call twist b (3,) safe? (free and clear for the horizon)
-        free, steps, _ = safety.scan_clearance(e.lidar, e.scan_prev, e.pose, e.pose_prev, b[None], pe)
-        return safety.safe_twists(free, steps, pe)[0]
+        return scan_safe(e, b[None], e.lidar, e.scan_prev, pe)[0]
 
     def candidates(b, w):  # (C, 3) the filter's candidate body twists for twist b (3,), wheels w (3,).
         return jnp.stack([c for c, _ in safety.candidate_twists(b, w, pe)])
@@ -145,8 +148,7 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
         return jnp.any(safety.safe_twists(free, steps, pe))
 
     def any_scan_safe(e, b, w, ranges, prev, prm):  # Does the scan filter judge any candidate safe?
-        free, steps, _ = safety.scan_clearance(ranges, prev, e.pose, e.pose_prev, candidates(b, w), prm)
-        return jnp.any(safety.safe_twists(free, steps, prm))
+        return jnp.any(scan_safe(e, candidates(b, w), ranges, prev, prm))
 
     def true_scan(e):  # The noise-free scan of e's state (the counterfactual: this diagnostic reads the truth).
         return lidar.scan(e.scene, e.pose[:2], e.pose[2], pe.num_beams, pe.max_range, e.peds, pe.ped_radius)
