@@ -75,6 +75,7 @@ CENTROID_TOL = 0.04
 # seen whole): pushed this far away from the sensor, a walker passing sideways at 1 m is read at 0.56
 # m/s of its 0.6 (0.47 from the arc's centroid itself, which sweeps a smaller circle).
 SEG_DEPTH = 0.15
+AWAY = 1e7  # m: where `scan_clearance` puts unconfirmed returns (squared, far beyond FAR).
 
 
 def candidate_twists(body: jax.Array, wheels: jax.Array, params: EnvParams) -> list[tuple[jax.Array, jax.Array]]:
@@ -82,9 +83,20 @@ def candidate_twists(body: jax.Array, wheels: jax.Array, params: EnvParams) -> l
     also zero and EVADE_DIRECTIONS full-speed body-frame translations (a unicycle: straight ahead)."""
     if params.safety_fallback == "stop":
         return [(body, wheels)]
+    return [(body, wheels)] + escape_twists(params)
+
+
+def escape_directions(params: EnvParams) -> int:
+    """How many full-speed translations the evasive filter tries: EVADE_DIRECTIONS (omni), else one (ahead)."""
+    return EVADE_DIRECTIONS if params.action_mode == "omni" else 1
+
+
+def escape_twists(params: EnvParams) -> list[tuple[jax.Array, jax.Array]]:
+    """The evasive filter's fixed candidates [(body (3,), wheels (3,)), ...]: zero, then the
+    `escape_directions` full-speed body-frame translations."""
     zero = jnp.zeros(3, jnp.float32)
-    angles = 2.0 * np.pi * np.arange(EVADE_DIRECTIONS if params.action_mode == "omni" else 1) / EVADE_DIRECTIONS
-    return [(body, wheels), (zero, zero)] + [
+    angles = 2.0 * np.pi * np.arange(escape_directions(params)) / EVADE_DIRECTIONS
+    return [(zero, zero)] + [
         kinematics.execute(jnp.asarray([np.cos(a), np.sin(a), 0.0][: params.action_size], jnp.float32), params)
         for a in angles]
 
@@ -182,8 +194,28 @@ def previous_in_frame(prev_ranges: jax.Array, prev_pose: jax.Array, pose: jax.Ar
     rho = jnp.sqrt(lx * lx + ly * ly)
     bearing = (jnp.arctan2(ly, lx) + np.pi / n) % (2.0 * np.pi)
     sector = jnp.minimum(jnp.floor(bearing * (s_count / (2.0 * np.pi))).astype(jnp.int32), s_count - 1)
-    member = (sector[None, :] == jnp.arange(s_count, dtype=jnp.int32)[:, None]) & hit[None, :]  # (S, num_beams)
-    return nearest(jnp.broadcast_to(rho[None, :], member.shape), member, rmax, rate_order(params))
+    return sector_nearest(rho, sector, hit, s_count, rmax, rate_order(params))
+
+
+def sector_nearest(values: jax.Array, sector: jax.Array, member: jax.Array, count: int, fill: float,
+                   k: int) -> jax.Array:
+    """The k smallest (count, k), ascending, of values (N,) in each of `count` sectors (sector (N,) int32
+    ids) where member (N,) bool; `fill` where fewer, and no value above `fill` (as `nearest` over the
+    (count, N) membership table, which holds N - members fills per row). k rounds of a segment minimum,
+    each removing one first occurrence of its minimum: bitwise the same values, without the table
+    (count x N per copy, which made this the scan filter's costliest part)."""
+    n = values.shape[0]
+    ids = jnp.where(member, sector, count)  # Non-members in a bucket of their own.
+    x = jnp.where(member, values, jnp.inf)
+    beam = jnp.arange(n, dtype=jnp.int32)
+    out = []
+    for j in range(k):
+        low = jax.ops.segment_min(x, ids, num_segments=count + 1)
+        out.append(jnp.minimum(low[:count], fill))
+        if j + 1 < k:
+            first = jax.ops.segment_min(jnp.where(x == low[ids], beam, n), ids, num_segments=count + 1)
+            x = jnp.where(beam == first[ids], jnp.inf, x)
+    return jnp.stack(out, -1)
 
 
 def scan_motion(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, prev_pose: jax.Array,
@@ -353,13 +385,20 @@ def scan_clearance(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, p
     ang = pose[2] + jnp.asarray(lidar.beam_angles(p.num_beams), jnp.float32)
     cos_a, sin_a = jnp.cos(ang), jnp.sin(ang)
 
+    # FAR where any return is unconfirmed, as if each such return stood FAR away: what the minimum over
+    # the confirmed ones is clipped to. Moving the unconfirmed returns out of reach (AWAY, whose squared
+    # distance exceeds FAR) instead of masking every (point, return) distance is the same minimum and
+    # ~5x faster on CPU (XLA fuses the masked reduction poorly).
+    cap = jnp.where(jnp.all(confirmed), jnp.inf, FAR)
+
     def gap2(qx, qy, rng, t=None):  # Smallest squared distance from points (...) to the returns at ranges
         # rng (num_beams,), moved t seconds at their segment's velocity when given.
         wx, wy = pose[0] + rng * cos_a, pose[1] + rng * sin_a
         if t is not None:
             wx, wy = wx + vel[:, 0] * t, wy + vel[:, 1] * t
+        wx, wy = jnp.where(confirmed, wx, AWAY), jnp.where(confirmed, wy, AWAY)
         d2 = (qx[..., None] - wx) ** 2 + (qy[..., None] - wy) ** 2
-        return jnp.min(jnp.where(confirmed, d2, FAR), axis=-1)
+        return jnp.minimum(jnp.min(d2, axis=-1), cap)
 
     now = gap2(first[0], first[1], ranges)  # (C,) squared
     free = jnp.sqrt(now) >= need
