@@ -74,6 +74,15 @@ def observation_entries(p: EnvParams) -> list[dict]:
         for i, name in enumerate(["vx", "vy", "omega"] if p.action_mode == "omni" else ["v", "omega"]):
             add(f"pending_{name}", "1", 1.0, f"action {i} commanded at the last step (in [-1, 1]), which the base "
                 "executes at this one")
+    if p.observe_escape:
+        n_esc = safety.escape_size(p) // 2
+        names = ["zero"] + [f"escape_{round(360 * i / safety.EVADE_DIRECTIONS)}deg" for i in range(n_esc - 1)]
+        for name in names:
+            add(f"{name}_clear_share", "1", 1.0, f"scan filter: share of the safety horizon the {name} twist stays "
+                "clear of the scans' predicted returns (0 unless free after dt)")
+        for name in names:
+            add(f"{name}_room", "m", safety.ESCAPE_CAP, f"scan filter: the {name} twist's clearance beyond "
+                "robot_radius + safety_margin over the horizon, up to escape_cap")
     add("goal_x", "m", pos, "goal x in the world frame")
     add("goal_y", "m", pos, "goal y in the world frame")
     add("goal_distance", "m", pos, "straight-line distance to the goal")
@@ -121,7 +130,7 @@ def metadata(cfg: config.TrainConfig, hidden: list[int], source: dict) -> dict:
             "layout": {"position": _slice(lay.position), "velocity": _slice(lay.velocity), "omega": lay.omega,
                        "heading": _slice(lay.heading), "wheels": _slice(lay.wheels), "collision": lay.collision,
                        "lidar": _slice(lay.lidar), "lidar_history": _slice(lay.lidar_history),
-                       "guide": _slice(lay.guide), "pending": _slice(lay.pending), "goal_block": _slice(lay.goal_block)},
+                       "guide": _slice(lay.guide), "pending": _slice(lay.pending), "escape": _slice(lay.escape), "goal_block": _slice(lay.goal_block)},
             "scales": {"position": observation.POS_SCALE, "velocity": p.v_max, "omega": p.omega_max,
                        "wheels": kinematics.wheel_limit(p), "lidar": p.max_range},
             "lidar": {"num_beams": p.num_beams, "bins": p.obs_bins, "pooling": "min" if p.obs_bins else "none",
@@ -153,6 +162,7 @@ def metadata(cfg: config.TrainConfig, hidden: list[int], source: dict) -> dict:
             "safety_source": p.safety_source, "sensors": p.sensors,
             "scan_filter": {"sectors": safety.sectors(p), "gate_speed": safety.GATE_SPEED,
                             "tolerance": safety.TOLERANCE, "evade_directions": safety.EVADE_DIRECTIONS,
+                            "escape_cap": safety.ESCAPE_CAP,
                             "deadband_sigmas": safety.DEADBAND_SIGMAS, "rate_order": safety.rate_order(p),
                             "range_noise": [float(v) for v in safety.range_noise_spec(p)],
                             "motion": p.scan_motion, "despike": p.despikes_scans, "half_beam_sectors": True,

@@ -86,6 +86,7 @@ class Policy:
         self.obs_size = int(metadata["observation"]["size"])
         self.action_size = int(metadata["action"]["size"])
         self._prev = None  # The scan filter's previous (scan, odometry pose), see `command`.
+        self._seen = None  # The observed escapes' previous (scan, pose), see `observation`.
         self.last_overridden = False
 
     @classmethod
@@ -146,7 +147,8 @@ class Policy:
         return r.reshape(*r.shape[:-1], bins, lid["num_beams"] // bins).min(-1)
 
     def observation(self, *, position, heading, velocity, omega, wheels, ranges, goal, collided: bool = False,
-                    history=None, waypoint=None, path_length=None, pending=None) -> np.ndarray:
+                    history=None, waypoint=None, path_length=None, pending=None, prev_ranges=None,
+                    prev_pose=None) -> np.ndarray:
         """One observation (D,) float32 in the layout the policy was trained on.
 
         Args (SI units, one frame `world` for position, velocity, goal and waypoint, e.g. map or odom):
@@ -158,6 +160,10 @@ class Policy:
           waypoint: (2,) m and path_length: m, the path hint's aim and path cost left (path_hint only);
           pending: (action_size,) the action commanded at the last step, which the base executes now
             (observe_pending only; zero right after a reset).
+          prev_ranges: (num_beams,) m and prev_pose: (x, y, heading), the previous raw scan and its
+            odometry pose (observe_escape only: the scan filter's view of its escapes, built from
+            this scan and that one); default: those of the last call (after `reset_filter`, this
+            scan: nothing moves). Call once per control step.
         """
         meta, lay = self.metadata, self.layout
         sc = meta["observation"]["scales"]
@@ -188,6 +194,14 @@ class Policy:
                 raise ValueError("this policy observes the pending action: pass pending=the action commanded at "
                                  "the last step (docs/deploy.md)")
             parts.append(list(np.clip(np.asarray(pending, np.float64).reshape(-1), -1.0, 1.0)))
+        esc = lay.get("escape", [0, 0])
+        if esc[1] > esc[0]:
+            now, here = self.clean_scan(ranges), np.array([x, y, heading], np.float64)
+            if prev_ranges is None:
+                prev_ranges, prev_pose = (now, here) if self._seen is None else self._seen
+            self._seen = (now, here)
+            parts.append(list(ScanFilter(meta).escape_features(now, self.clean_scan(prev_ranges), here,
+                                                               np.asarray(prev_pose, np.float64))))
         gx, gy = (float(v) for v in goal)
         parts.append([gx / sc["position"], gy / sc["position"], np.hypot(gx - x, gy - y) / sc["position"],
                       *bearing(gx, gy)])
@@ -239,7 +253,7 @@ class Policy:
 
     def reset_filter(self) -> None:
         """Forget the previous scan (after the robot was moved by hand, or at start)."""
-        self._prev = None
+        self._prev = self._seen = None
 
     def clean_scan(self, ranges) -> np.ndarray:
         """Raw scans (..., num_beams) in metres, cleaned: NaN, inf and beyond range -> max_range; negatives -> 0."""
@@ -293,6 +307,7 @@ class ScanFilter:
         self.need = float(env["robot_radius"]) + float(env["safety_margin"])
         self.radius = float(env["robot_radius"])
         self.directions = int(sf["evade_directions"])
+        self.escape_cap = float(sf.get("escape_cap", 1.0))  # Observed escapes (observe_escape) only.
         # Exports written before the deadband (2026-12-18) have no deadband: noise-free sensors.
         self.deadband = float(sf.get("deadband_sigmas", 0.0))
         self.order = int(sf.get("rate_order", 1))  # Before it: the sector's nearest return.
@@ -437,14 +452,25 @@ class ScanFilter:
         clear = np.sqrt(np.minimum.accumulate(rows, axis=0))
         return free, np.sum(clear >= self.need, axis=0), clear[-1]
 
+    def escapes(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The evasive fallback's fixed candidates (`safety.escape_twists`): zero, then the full-speed
+        body-frame translations, each (body (3,), wheels (3,))."""
+        size = int(self.action["size"])
+        out = [(np.zeros(3), np.zeros(3))]
+        for a in 2.0 * np.pi * np.arange(self.directions if size == 3 else 1) / self.directions:
+            out.append(execute(np.array([np.cos(a), np.sin(a), 0.0][:size]), self.action))
+        return out
+
+    def escape_features(self, ranges, prev, pose, prev_pose) -> np.ndarray:
+        """`safety.escape_features`: for zero and each escape translation, the share of the horizon it
+        stays clear (0 unless free after dt), then its clearance beyond the margin up to escape_cap over it."""
+        free, steps, clear = self.clearance(ranges, prev, pose, prev_pose, np.stack([b for b, _ in self.escapes()]))
+        share = np.where(free, steps, 0) / self.horizon
+        return np.concatenate([share, np.clip(clear - self.need, 0.0, self.escape_cap) / self.escape_cap])
+
     def __call__(self, ranges, prev, pose, prev_pose, body, wheels) -> tuple[np.ndarray, np.ndarray, bool]:
         """(body (3,), wheels (3,), overridden) for the twist body (3,) with wheel speeds (3,) (`safety.select_twist`)."""
-        cands = [(body, wheels)]
-        if self.fallback == "evade":
-            size = int(self.action["size"])
-            cands.append((np.zeros(3), np.zeros(3)))
-            for a in 2.0 * np.pi * np.arange(self.directions if size == 3 else 1) / self.directions:
-                cands.append(execute(np.array([np.cos(a), np.sin(a), 0.0][:size]), self.action))
+        cands = [(body, wheels)] + (self.escapes() if self.fallback == "evade" else [])
         free, steps, clear = self.clearance(ranges, prev, pose, prev_pose, np.stack([b for b, _ in cands]))
         if free[0] and steps[0] == self.horizon:
             return body, wheels, False

@@ -453,3 +453,35 @@ def test_runtime_observes_the_pending_action(tmp_path):
                                    rtol=0, atol=TOL)
         with pytest.raises(ValueError, match="pending action"):
             pol.observation(**kw)
+
+
+def test_runtime_observes_the_scan_filters_escapes(tmp_path):
+    """env.observe_escape=true: `Policy.observation` builds the escapes from the scan and the previous
+    one (NumPy `ScanFilter.escape_features`) as the env does, within 1e-5, over a few steps of a
+    crowded scenario with realistic sensors."""
+    cfg = policy_config(os.path.join(PRETRAINED, "otd3-field"))
+    cfg = C.validate(C.merge_overrides(cfg, ["num_seeds=1", "env.observe_escape=true", "env.sensor_randomize=false"]))
+    env = E.make("eval-3", share_with=("eval-3",), **C.env_kwargs(cfg))
+    lay = env.layout
+    actor = Actor(tuple(cfg.learner.hidden), 3)
+    run = tmp_path / "run"
+    save_policy(str(run), {"actor": actor.init(jax.random.PRNGKey(0), jnp.zeros((1, lay.size)))}, cfg)
+    ex = export.load(str(run), 0)
+    export.write_numpy(ex, str(tmp_path / "p.npz"))
+    pol = _runtime(str(tmp_path)).Policy.load(str(tmp_path / "p.npz"))
+    assert [e["name"] for e in ex.metadata["observation"]["entries"]][lay.escape][:2] == [
+        "zero_clear_share", "escape_0deg_clear_share"]
+    step = jax.jit(env.step_batch)
+    st = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), 4))
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        st = step(st, jnp.asarray(rng.uniform(-1, 1, (4, 3)), jnp.float32))
+        es = jax.device_get(st.pipeline_state)
+        aim, length = jax.device_get(jax.vmap(lambda s: planner.waypoint(s.path_field, s.scene, s.pose[:2], s.goal,
+                                                                        env.params))(st.pipeline_state))
+        for i in np.flatnonzero(~np.asarray(es.collided)):
+            built = pol.observation(position=es.pose[i, :2], heading=es.pose[i, 2], velocity=es.twist[i, :2],
+                                    omega=es.twist[i, 2], wheels=es.wheel_speeds[i], ranges=es.lidar[i],
+                                    goal=es.goal[i], history=np.asarray(es.lidar_hist)[i], waypoint=aim[i],
+                                    path_length=length[i], prev_ranges=es.scan_prev[i], prev_pose=es.pose_prev[i])
+            np.testing.assert_allclose(built, np.asarray(st.obs)[i], rtol=0, atol=TOL)

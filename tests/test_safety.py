@@ -635,3 +635,24 @@ def test_single_beam_outliers_are_bridged_before_the_scan_filter_reads_them():
         scan = jnp.asarray(ahead)
         _, _, overridden, _ = safety.scan_filter(scan, scan, pose, pose, body, wheels_of(body, q), q)
         assert bool(overridden) == stopped, despike
+
+
+def test_observed_escapes_say_which_way_is_open():
+    """env.observe_escape: `escape_features` is the scan filter's view of zero and its 8 escape
+    translations (share of the horizon clear, room beyond the margin), a function of the scans and
+    odometry alone. Facing a wall 0.35 m ahead: standing and backing away stay clear the whole horizon
+    with room, driving at the wall does not; the features sit before the goal block."""
+    from otd3_jax.env import observation as O
+
+    p = make("eval-2", safety_filter=True, safety_source="scan", safety_fallback="evade", observe_escape=True).params
+    assert p.scan_history and safety.escape_size(p) == 18
+    q = jnp.array([0.35, 3.0, np.pi])  # Heading -x, the wall x = 0 0.35 m ahead.
+    r = lidar.scan(bare_scene(p), q[:2], q[2], p.num_beams, p.max_range)
+    f = np.asarray(jax.jit(lambda r, q: safety.escape_features(r, r, q, q, p))(r, q))
+    share, room = f[:9], f[9:]
+    assert f.shape == (18,) and np.all((f >= 0) & (f <= 1))
+    assert share[0] == 1.0 and room[0] > 0  # Zero: clear, 0.1 m of room beyond the 0.25 m margin.
+    assert share[1] < 1.0 and share[5] == 1.0  # Ahead (at the wall) not clear the whole horizon; behind is.
+    assert room[5] > room[1]
+    lay = O.ObsLayout.of(p)
+    assert lay.escape.stop - lay.escape.start == 18 and lay.goal_block.start == lay.escape.stop

@@ -372,8 +372,11 @@ class NavEnv(Env):
         if p.scan_history:  # The scan this step started from, and its pose, become the previous one.
             nxt = nxt.replace(scan_prev=jnp.where(collided, again, es.lidar),
                               pose_prev=jnp.where(collided, nxt.pose, es.pose))
-        last_obs = self._observe(stepped.replace(lidar=jnp.where(collided, es.lidar, ranges), lidar_hist=hist),
-                                 None if aim is None else observation.guide_features(stepped.pose, aim, length))
+        seen = stepped.replace(lidar=jnp.where(collided, es.lidar, ranges), lidar_hist=hist)
+        if p.observe_escape:  # The scan pair the filter reads next (the previous pair on a collision's last obs).
+            seen = seen.replace(scan_prev=jnp.where(collided, es.scan_prev, es.lidar),
+                                pose_prev=jnp.where(collided, es.pose_prev, es.pose))
+        last_obs = self._observe(seen, None if aim is None else observation.guide_features(stepped.pose, aim, length))
 
         fl = lambda x: x.astype(jnp.float32)  # noqa: E731
         metrics = dict(goals=fl(adv["arrived"]), static_collisions=fl(adv["hit_static"]),
@@ -489,8 +492,11 @@ class NavEnv(Env):
         """es's observation; `guide`: its path-hint block when the caller has it."""
         if self.params.path_hint and guide is None:
             guide = observation.guide_features(es.pose, *self._guide(es, es.pose))
+        escape = None
+        if self.params.observe_escape:
+            escape = safety.escape_features(es.lidar, es.scan_prev, es.pose, es.pose_prev, self.params)
         return observation.observe(es.pose, es.twist, es.wheel_speeds, es.collided, es.lidar, es.goal, self.params,
-                                   es.lidar_hist, guide, es.pending)
+                                   es.lidar_hist, guide, es.pending, escape)
 
     # ------------------------------------------------------------------ relabelling API (for HER)
     def achieved_goal(self, obs: jax.Array) -> jax.Array:

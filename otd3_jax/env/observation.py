@@ -16,12 +16,15 @@ Layout of the flat float32 vector (L = obs_bins, or num_beams when obs_bins = 0)
 |                | bearing in the robot frame, path length left         | / POS_SCALE      |
 | [11+K:11+N]    | the pending action (observe_pending only): the one   | action units     |
 |                | commanded at the last step, executed at this one     |                  |
+|                | then the scan filter's escapes (observe_escape only, | 0..1             |
+|                | `safety.escape_features`)                            |                  |
 | [11+N:13+N]    | goal x, y (world)                                    | / POS_SCALE      |
 | [13+N]         | goal distance                                        | / POS_SCALE      |
 | [14+N:16+N]    | cos e, sin e: goal bearing in the robot frame        | -                |
 
 with M = (1 + H) * L (H = 0 by default: the paper's eq. 19, nothing in between), K = M + 3 with
-the path hint (`planner`), else K = M, and N = K + action_size with observe_pending, else N = K.
+the path hint (`planner`), else K = M, and N = K + action_size with observe_pending (else N = K), +
+`safety.escape_size` with observe_escape.
 
 The goal block is last; `relabel` replaces it for a substitute goal and `relabel_reward` recomputes
 the reward from the observation alone (everything D4 needs is in it).
@@ -34,7 +37,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from otd3_jax.env import kinematics, lidar
+from otd3_jax.env import kinematics, lidar, safety
 from otd3_jax.env.reward import goal_bearing, reward
 from otd3_jax.env.types import EnvParams, RewardCoefs
 
@@ -51,11 +54,13 @@ class ObsLayout:
     history: int = 0
     guided: bool = False
     pending_size: int = 0  # action_size with observe_pending, else 0.
+    escape_size: int = 0  # safety.escape_size with observe_escape, else 0.
 
     @classmethod
     def of(cls, params: EnvParams) -> "ObsLayout":
         return cls(params.lidar_obs_size, params.lidar_history, params.path_hint,
-                   params.action_size if params.observe_pending else 0)
+                   params.action_size if params.observe_pending else 0,
+                   safety.escape_size(params) if params.observe_escape else 0)
 
     position = slice(0, 2)
     velocity = slice(2, 4)
@@ -83,8 +88,13 @@ class ObsLayout:
         return slice(start, start + self.pending_size)
 
     @property
-    def goal_block(self) -> slice:
+    def escape(self) -> slice:
         start = self.pending.stop
+        return slice(start, start + self.escape_size)
+
+    @property
+    def goal_block(self) -> slice:
+        start = self.escape.stop
         return slice(start, start + GOAL_SIZE)
 
     @property
@@ -126,7 +136,7 @@ def pooled(ranges: jax.Array, params: EnvParams) -> jax.Array:
 
 
 def observe(pose, twist, wheels, collided, ranges, goal, params: EnvParams, history=None, guide=None,
-            pending=None) -> jax.Array:
+            pending=None, escape=None) -> jax.Array:
     """Build the observation (layout above) from one copy's quantities.
 
     Args:
@@ -135,6 +145,7 @@ def observe(pose, twist, wheels, collided, ranges, goal, params: EnvParams, hist
       history: (lidar_history, L) previous pooled scans in metres (needed when lidar_history > 0).
       guide: (3,) `guide_features` (needed with path_hint).
       pending: (action_size,) the action executed at the next step (needed with observe_pending).
+      escape: (escape_size,) `safety.escape_features` (needed with observe_escape).
     Returns:
       (ObsLayout.size,) float32.
     """
@@ -151,6 +162,7 @@ def observe(pose, twist, wheels, collided, ranges, goal, params: EnvParams, hist
         beams / params.max_range,
         *([guide] if params.path_hint else []),
         *([jnp.clip(pending, -1.0, 1.0)] if params.observe_pending else []),
+        *([escape] if params.observe_escape else []),
         goal_features(pose, goal),
     ]).astype(jnp.float32)
 

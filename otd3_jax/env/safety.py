@@ -76,6 +76,7 @@ CENTROID_TOL = 0.04
 # m/s of its 0.6 (0.47 from the arc's centroid itself, which sweeps a smaller circle).
 SEG_DEPTH = 0.15
 AWAY = 1e7  # m: where `scan_clearance` puts unconfirmed returns (squared, far beyond FAR).
+ESCAPE_CAP = 1.0  # m beyond robot_radius + safety_margin: an escape's clearance observed up to this.
 
 
 def candidate_twists(body: jax.Array, wheels: jax.Array, params: EnvParams) -> list[tuple[jax.Array, jax.Array]]:
@@ -428,3 +429,23 @@ def scan_filter(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, prev
     free, steps, clear = scan_clearance(ranges, prev_ranges, pose, prev_pose, jnp.stack([b for b, _ in cands]),
                                         params)
     return select_twist(cands, free, steps, clear, params)
+
+
+def escape_size(params: EnvParams) -> int:
+    """Width of `escape_features`: two values for zero and for each full-speed escape translation."""
+    return 2 * (1 + escape_directions(params))
+
+
+def escape_features(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, prev_pose: jax.Array,
+                    params: EnvParams) -> jax.Array:
+    """What the scan filter sees of its escapes, (escape_size,) in [0, 1] (arguments as in `scan_clearance`):
+    for zero and each of the full-speed body-frame translations (`escape_twists`, whatever the
+    fallback), the share of the safety horizon it stays clear (0 unless free after dt), then
+    its clearance beyond robot_radius + safety_margin up to ESCAPE_CAP, over ESCAPE_CAP. The same scans,
+    odometry and motion prediction as the filter's decision: a network that observes them can tell when
+    the filter would replace its twist and which way is open."""
+    bodies = jnp.stack([b for b, _ in escape_twists(params)])
+    free, steps, clear = scan_clearance(ranges, prev_ranges, pose, prev_pose, bodies, params)
+    share = jnp.where(free, steps, 0).astype(jnp.float32) / params.safety_horizon
+    room = jnp.clip(clear - (params.robot_radius + params.safety_margin), 0.0, ESCAPE_CAP) / ESCAPE_CAP
+    return jnp.concatenate([share, room])

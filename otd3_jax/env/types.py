@@ -98,6 +98,11 @@ class EnvParams:
     # this one (`EnvState.pending`; a robot knows what it sent). Without it the latency hides from the
     # learner which action a step's outcome belongs to.
     observe_pending: bool = False
+    # Observe what the scan filter sees of the escapes (`safety.escape_features`): for zero and each of
+    # EVADE_DIRECTIONS full-speed translations, the share of the safety horizon it stays clear and its
+    # clearance, from the same scans, odometry and motion prediction as the scan filter. The network can
+    # then tell when the filter would act, and steer before it does. Keeps the scan history.
+    observe_escape: bool = False
     # Path hint (not in the paper; see `planner`): observe, and be rewarded along, the direction of a
     # free path to the goal from a geodesic distance field over a path_grid x path_grid grid of the
     # static map, looking up to path_lookahead cells ahead. Goal-dependent: rules out HER.
@@ -175,6 +180,9 @@ class EnvParams:
         if self.observe_pending and self.sensors != "realistic":
             raise ValueError(f"EnvParams.observe_pending=True needs sensors='realistic' (got {self.sensors!r}): "
                              "with ideal sensors no action is pending")
+        if self.observe_escape and self.safety_fallback != "evade":
+            raise ValueError(f"EnvParams.observe_escape=True needs safety_fallback='evade' (got "
+                             f"{self.safety_fallback!r}): the observed escapes are the evasive filter's candidates")
         if self.safety_horizon > 1 and self.safety_fallback != "evade":
             raise ValueError(f"EnvParams.safety_horizon={self.safety_horizon} needs safety_fallback='evade' "
                              f"(got {self.safety_fallback!r}); 'stop' checks the next pose only")
@@ -192,8 +200,9 @@ class EnvParams:
 
     @property
     def scan_history(self) -> bool:
-        """Whether the state keeps the previous raw scan and its pose (the scan-only filter needs them)."""
-        return self.safety_filter and self.safety_source == "scan"
+        """Whether the state keeps the previous raw scan and its pose (the scan-only filter and the
+        observed escapes need them)."""
+        return (self.safety_filter and self.safety_source == "scan") or self.observe_escape
 
     @property
     def realistic(self) -> bool:

@@ -53,6 +53,7 @@ class EnvConfig:
     scan_centroid_deadband: bool = True  # realistic: segment motion's deadband is its centroid's noise (`env.safety`).
     scan_occluded_segments: bool = True  # scan: segments partly hidden by a nearer return may move too (`env.safety`).
     observe_pending: bool = False  # realistic: the last commanded action (executed next) is observed too.
+    observe_escape: bool = False  # the scan filter's view of zero and its escape translations is observed (`env.safety`).
     # Not in the paper: observe and follow the direction of a free path to the goal (a geodesic field
     # over a path_grid^2 grid of the static map, `otd3_jax.env.planner`). Needs her.strategy=none.
     path_hint: bool = False
@@ -502,6 +503,9 @@ NAMED_PRESETS["otd3-field"] = [*NAMED_PRESETS["otd3-plus"], "env.safety_source=s
 # elsewhere the critic, which learns an override as a collision, alone moves the actor. Chosen on the
 # dev split (docs/experiments.md, "Three training levers").
 NAMED_PRESETS["otd3-field-skip"] = [*NAMED_PRESETS["otd3-field"], "learner.demo_skip_unsafe=true"]
+# otd3-field observing the scan filter's escapes (env.observe_escape): on one dev seed the network alone
+# gained 6 points on eval-3 and the filter acted 40 % less often (docs/experiments.md); 3 seeds next.
+NAMED_PRESETS["otd3-field-escape"] = [*NAMED_PRESETS["otd3-field"], "env.observe_escape=true"]
 
 
 def parse_overrides(overrides: list[str]) -> TrainConfig:
