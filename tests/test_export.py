@@ -455,6 +455,7 @@ def test_runtime_observes_the_pending_action(tmp_path):
             pol.observation(**kw)
 
 
+@pytest.mark.slow
 def test_runtime_observes_the_scan_filters_escapes(tmp_path):
     """env.observe_escape=true: `Policy.observation` builds the escapes from the scan and the previous
     one (NumPy `ScanFilter.escape_features`) as the env does, within 1e-5, over a few steps of a
