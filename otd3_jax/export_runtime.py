@@ -87,6 +87,7 @@ class Policy:
         self.action_size = int(metadata["action"]["size"])
         self._prev = None  # The scan filter's previous (scan, odometry pose), see `command`.
         self._seen = None  # The observed escapes' previous (scan, pose), see `observation`.
+        self._scan_filter = None  # Built on first use (`scan_filter`): exports without the filter lack its keys.
         self.last_overridden = False
 
     @classmethod
@@ -200,7 +201,7 @@ class Policy:
             if prev_ranges is None:
                 prev_ranges, prev_pose = (now, here) if self._seen is None else self._seen
             self._seen = (now, here)
-            parts.append(list(ScanFilter(meta).escape_features(now, self.clean_scan(prev_ranges), here,
+            parts.append(list(self.scan_filter().escape_features(now, self.clean_scan(prev_ranges), here,
                                                                np.asarray(prev_pose, np.float64))))
         gx, gy = (float(v) for v in goal)
         parts.append([gx / sc["position"], gy / sc["position"], np.hypot(gx - x, gy - y) / sc["position"],
@@ -246,10 +247,15 @@ class Policy:
             prev_ranges, prev_pose = (ranges, pose) if self._prev is None else self._prev
         else:
             prev_ranges, prev_pose = self.clean_scan(prev_ranges), np.asarray(prev_pose, np.float64)
-        filt = ScanFilter(self.metadata)
-        body, wheels, self.last_overridden = filt(ranges, prev_ranges, pose, prev_pose, body, wheels)
+        body, wheels, self.last_overridden = self.scan_filter()(ranges, prev_ranges, pose, prev_pose, body, wheels)
         self._prev = (ranges, pose)
         return body, wheels
+
+    def scan_filter(self) -> "ScanFilter":
+        """The metadata's `ScanFilter` (constants only), built once and shared by `observation` and `command`."""
+        if self._scan_filter is None:
+            self._scan_filter = ScanFilter(self.metadata)
+        return self._scan_filter
 
     def reset_filter(self) -> None:
         """Forget the previous scan (after the robot was moved by hand, or at start)."""
