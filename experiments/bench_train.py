@@ -36,7 +36,9 @@
    the env step (with the filter and the path hint), the env step without the filter (the filter's
    share is the difference) and without the path hint, the demonstrator's labels of the copies'
    observations, the buffer's insert + one batch's sample, and `updates_per_step` gradient updates.
-   The parts' sum beside the chunk's step says what fusing them in one program saves or costs.
+   The parts' sum beside the chunk's step says what fusing them in one program saves or costs. For
+   the TD3 family, one update by part the same way (`iters` 20): the critic's loss and gradient (of
+   it the TD3 target), the actor's, clipping + Adam, one batch's sample, and the whole update.
 
 Timings are wall-clock on whatever JAX backend is default (CPU here). The last lines are
 `key=value`: `env_steps_per_s_<N>=`, `updates_per_s_<N>=` for each N, `chunk_compile_s=` (the largest
@@ -192,6 +194,38 @@ def _part_shares(cfg, repeats: int) -> dict[str, float]:
     return out
 
 
+def _update_parts(cfg, repeats: int, iters: int = 20) -> dict[str, float]:
+    """Milliseconds per gradient update of each part of one TD3-family update, timed alone (see 4.)."""
+    import optax
+
+    from otd3_jax.learner import losses, td3, train
+    from otd3_jax.learner.train import make_trainer
+
+    tr = make_trainer(cfg)
+    env, lc = tr.env, cfg.learner
+    pc = td3.make_pieces(cfg, env)
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    ts = ts.replace(buffer=ts.buffer.replace(col=jnp.int32(ts.buffer.columns)))  # Full: samples span it all.
+    sample = train.make_sample(cfg, train.goal_fns(cfg, env))
+    batch = td3.split_stored(jax.jit(sample)(ts.buffer, jax.random.PRNGKey(3)), env.action_size, pc.collect, pc.keep)
+    p, tgt, key = ts.params, ts.target, jax.random.PRNGKey(5)
+    ms = lambda body, x: _best_of(_looped(body, x, iters), repeats) / iters * 1e3  # noqa: E731
+    c_grad = lambda x: jax.value_and_grad(pc.critic_loss, has_aux=True)(x[0], tgt["actor"], tgt["critic"], x[1], key)
+    target = lambda x: losses.td3_target(  # noqa: E731
+        x["reward"], x["terminal"], x["next_obs"], key, lambda o: pc.actor.apply(tgt["actor"], o),
+        lambda o, a: pc.critic.apply(tgt["critic"], o, a), x.get("discount", lc.discount), lc.policy_noise, lc.noise_clip)
+    a_grad = lambda x: jax.value_and_grad(pc.actor_loss, has_aux=True)(x[0], p["critic"], x[1], lc.demo_weight)
+    g = jax.tree.map(jnp.ones_like, p["critic"])
+    c_opt = lambda x: optax.apply_updates(x[0], pc.c_tx.update(x[1], ts.opt["critic"], x[0])[0])  # noqa: E731
+    one = jax.jit(lambda t, k: jax.lax.scan(tr.update, t, jax.random.split(k, iters))[0].params)
+    return {"critic loss + gradient": ms(c_grad, (p["critic"], batch)),
+            "of it: the TD3 target": ms(target, batch),
+            "actor loss + gradient": ms(a_grad, (p["actor"], batch)),
+            "clip + Adam (critic)": ms(c_opt, (p["critic"], g)),
+            "one batch sampled": ms(lambda o: sample(ts.buffer, jax.random.PRNGKey(3)), batch["obs"]),
+            "the whole update": _best_of(lambda: one(ts, key), repeats) / iters * 1e3}
+
+
 def phase_compile(preset: str, seeds: list[int], chunk_steps: int, extra: list[str]) -> dict[str, dict]:
     """Compile times of `preset`'s chunk and evaluation per seed count, in this process (JAX's caches off).
 
@@ -293,6 +327,11 @@ def bench_phases(args: argparse.Namespace) -> list[str]:
             total = sum(v for k, v in parts.items() if "without" not in k)
             print(f"    sum of the parts (env step, demonstrator, buffer, updates) {total:.2f} ms against {step_ms:.2f} ms "
                   f"for the chunk's step")
+            if cfg.algo in ("otd3", "td3"):
+                delay = cfg.learner.policy_delay
+                print(f"    one gradient update, by part (the actor's every {delay}th):")
+                for name, v in _update_parts(cfg, args.repeats).items():
+                    print(f"      {name:32s} {v:7.2f} ms")
     return results
 
 def bench_layout(algo: str, num_envs: int, chunk_steps: int, repeats: int, seed: int, extra: list[str],

@@ -51,7 +51,8 @@ def egocentric(obs: np.ndarray, layout: dict) -> np.ndarray:
     """`observation.egocentric`: the robot-frame part of observations (..., D) -> (..., D - 6).
 
     Kept: the velocity rotated into the robot frame (2), omega, wheel speeds, collision flag, lidar
-    (and history), path hint, goal distance, cos e, sin e. Dropped: position, heading, goal x, y.
+    (and history), path hint, pending action, escapes, goal distance, cos e, sin e. Dropped: position,
+    heading, goal x, y.
     """
     h, v, om, w, g = (layout[k] for k in ("heading", "velocity", "omega", "wheels", "goal_block"))
     c, s = obs[..., h[0]:h[0] + 1], obs[..., h[0] + 1:h[0] + 2]
@@ -87,7 +88,7 @@ class Policy:
         self.action_size = int(metadata["action"]["size"])
         self._prev = None  # The scan filter's previous (scan, odometry pose), see `command`.
         self._seen = None  # The observed escapes' previous (scan, pose), see `observation`.
-        self._scan_filter = None  # Built on first use (`scan_filter`): exports without the filter lack its keys.
+        self._scan_filter = None  # Built on first use (`scan_filter`): exports older than the scan filter lack its keys.
         self.last_overridden = False
 
     @classmethod
@@ -163,8 +164,13 @@ class Policy:
             (observe_pending only; zero right after a reset).
           prev_ranges: (num_beams,) m and prev_pose: (x, y, heading), the previous raw scan and its
             odometry pose (observe_escape only: the scan filter's view of its escapes, built from
-            this scan and that one); default: those of the last call (after `reset_filter`, this
-            scan: nothing moves). Call once per control step.
+            this scan and that one; both or neither); default: those of the last call (after
+            `reset_filter`, this scan: nothing moves). Call once per control step. With
+            observe_escape, `position` and `heading` must be the odometry pose the scan was taken at
+            (one continuous frame: a map frame's corrections would read as motion). Right after a
+            reset the env holds a second, independent reading of the standing robot's scan as the
+            previous one (realistic sensors), so a spurious return in one is not confirmed by the
+            other; on a robot, pass the sensor's previous frame as prev_ranges / prev_pose then.
         """
         meta, lay = self.metadata, self.layout
         sc = meta["observation"]["scales"]
@@ -198,11 +204,9 @@ class Policy:
         esc = lay.get("escape", [0, 0])
         if esc[1] > esc[0]:
             now, here = self.clean_scan(ranges), np.array([x, y, heading], np.float64)
-            if prev_ranges is None:
-                prev_ranges, prev_pose = (now, here) if self._seen is None else self._seen
+            before, there = self._previous(prev_ranges, prev_pose, self._seen, now, here)
             self._seen = (now, here)
-            parts.append(list(self.scan_filter().escape_features(now, self.clean_scan(prev_ranges), here,
-                                                               np.asarray(prev_pose, np.float64))))
+            parts.append(list(self.scan_filter().escape_features(now, before, here, there)))
         gx, gy = (float(v) for v in goal)
         parts.append([gx / sc["position"], gy / sc["position"], np.hypot(gx - x, gy - y) / sc["position"],
                       *bearing(gx, gy)])
@@ -226,8 +230,10 @@ class Policy:
         env.safety_source "scan") needs `ranges` (num_beams,) m, the raw scan the observation was
         built from, and `pose` (3,) x, y, heading, the odometry pose it was taken at: the twist is
         then filtered as the env filters it (`ScanFilter`, `otd3_jax.env.safety.scan_filter`),
-        against the previous call's scan and pose (or `prev_ranges`, `prev_pose` when given; the
-        first call after `reset_filter` uses the current ones: nothing moves). `last_overridden`
+        against the previous call's scan and pose (or `prev_ranges`, `prev_pose` when given, both
+        or neither; the first call after `reset_filter` uses the current ones: nothing moves, where
+        the env holds a second reading of the standing robot's scan: pass the sensor's previous
+        frame to match it). `last_overridden`
         says whether the filter replaced the twist. An oracle filter (the simulator's truth) is not
         part of this: a robot has no equivalent of it (docs/deploy.md).
         """
@@ -243,13 +249,27 @@ class Policy:
             raise ValueError(f"command with the scan filter takes one action (A,), got shape {np.shape(action)}")
         ranges = self.clean_scan(ranges)
         pose = np.asarray(pose, np.float64)
-        if prev_ranges is None:
-            prev_ranges, prev_pose = (ranges, pose) if self._prev is None else self._prev
-        else:
-            prev_ranges, prev_pose = self.clean_scan(prev_ranges), np.asarray(prev_pose, np.float64)
+        prev_ranges, prev_pose = self._previous(prev_ranges, prev_pose, self._prev, ranges, pose)
         body, wheels, self.last_overridden = self.scan_filter()(ranges, prev_ranges, pose, prev_pose, body, wheels)
         self._prev = (ranges, pose)
         return body, wheels
+
+    def _previous(self, prev_ranges, prev_pose, last, ranges: np.ndarray, pose: np.ndarray):
+        """The previous raw scan (num_beams,) and its odometry pose (3,) for the scan filter's two-scan view:
+        the ones given (both or neither), else `last` (the previous call's), else this scan and pose
+        (`ranges`, cleaned, and `pose`: nothing moves)."""
+        if (prev_ranges is None) != (prev_pose is None):
+            given, missing = ("prev_ranges", "prev_pose") if prev_pose is None else ("prev_pose", "prev_ranges")
+            raise ValueError(f"{given} was passed without {missing}: pass prev_ranges=(num_beams,) m and "
+                             "prev_pose=(x, y, heading) together, or neither (the last call's are used)")
+        if prev_ranges is None:
+            return (ranges, pose) if last is None else last
+        there = np.asarray(prev_pose, np.float64)
+        if there.shape != (3,):
+            raise ValueError(f"prev_pose must be (x, y, heading), shape (3,); got shape {there.shape}")
+        if np.shape(prev_ranges) != ranges.shape:
+            raise ValueError(f"prev_ranges must be one scan of shape {ranges.shape}; got shape {np.shape(prev_ranges)}")
+        return self.clean_scan(prev_ranges), there
 
     def scan_filter(self) -> "ScanFilter":
         """The metadata's `ScanFilter` (constants only), built once and shared by `observation` and `command`."""

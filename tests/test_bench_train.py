@@ -34,3 +34,6 @@ def test_phases_measures_compile_run_and_parts():
     for part in ("env step", "env step without the filter", "env step without the path hint",
                  "demonstrator labels", "buffer insert + sample", "2 gradient updates"):
         assert f"    {part} " in out, part
+    for part in ("critic loss + gradient", "of it: the TD3 target", "actor loss + gradient", "clip + Adam (critic)",
+                 "one batch sampled", "the whole update"):
+        assert f"      {part} " in out, part

@@ -291,6 +291,16 @@ def test_exported_stack_with_the_scan_filter_equals_the_jax_stack(scan_rollout, 
     np.testing.assert_allclose(first, r["body"][0], atol=TOL)
     with pytest.raises(ValueError, match="pass ranges="):
         pol.command(pol(r["obs"][0]))
+    with pytest.raises(ValueError, match="prev_ranges was passed without prev_pose"):
+        pol.command(pol(r["obs"][0]), ranges=r["ranges"][0], pose=r["pose"][0], prev_ranges=r["prev_ranges"][0])
+    with pytest.raises(ValueError, match="prev_pose was passed without prev_ranges"):
+        pol.command(pol(r["obs"][0]), ranges=r["ranges"][0], pose=r["pose"][0], prev_pose=r["prev_pose"][0])
+    with pytest.raises(ValueError, match=r"prev_pose must be \(x, y, heading\), shape \(3,\); got shape \(2,\)"):
+        pol.command(pol(r["obs"][0]), ranges=r["ranges"][0], pose=r["pose"][0], prev_ranges=r["prev_ranges"][0],
+                    prev_pose=r["prev_pose"][0][:2])
+    with pytest.raises(ValueError, match="prev_ranges must be one scan of shape"):
+        pol.command(pol(r["obs"][0]), ranges=r["ranges"][0], pose=r["pose"][0], prev_ranges=r["prev_ranges"][:2],
+                    prev_pose=r["prev_pose"][0])
 
 
 @pytest.mark.parametrize("centroid,occluded", [(False, False), (True, False), (True, True)])
@@ -480,7 +490,7 @@ def test_runtime_observes_the_scan_filters_escapes(tmp_path):
         es = jax.device_get(st.pipeline_state)
         aim, length = jax.device_get(jax.vmap(lambda s: planner.waypoint(s.path_field, s.scene, s.pose[:2], s.goal,
                                                                         env.params))(st.pipeline_state))
-        for i in np.flatnonzero(~np.asarray(es.collided)):
+        for i in range(len(es.pose)):  # A collided row's obs is its respawned state's, from that state's pair.
             built = pol.observation(position=es.pose[i, :2], heading=es.pose[i, 2], velocity=es.twist[i, :2],
                                     omega=es.twist[i, 2], wheels=es.wheel_speeds[i], ranges=es.lidar[i],
                                     goal=es.goal[i], history=np.asarray(es.lidar_hist)[i], waypoint=aim[i],

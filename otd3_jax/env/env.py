@@ -373,7 +373,9 @@ class NavEnv(Env):
             nxt = nxt.replace(scan_prev=jnp.where(collided, again, es.lidar),
                               pose_prev=jnp.where(collided, nxt.pose, es.pose))
         seen = stepped.replace(lidar=jnp.where(collided, es.lidar, ranges), lidar_hist=hist)
-        if p.observe_escape:  # The scan pair the filter reads next (the previous pair on a collision's last obs).
+        # The scan pair the filter reads next. A collision's last obs keeps the pair before the step, placed
+        # at the collision pose: that obs is terminal (its value is never bootstrapped), so nothing learns from it.
+        if p.observe_escape:
             seen = seen.replace(scan_prev=jnp.where(collided, es.scan_prev, es.lidar),
                                 pose_prev=jnp.where(collided, es.pose_prev, es.pose))
         last_obs = self._observe(seen, None if aim is None else observation.guide_features(stepped.pose, aim, length))

@@ -14,17 +14,17 @@ Layout of the flat float32 vector (L = obs_bins, or num_beams when obs_bins = 0)
 | [11+L:11+M]    | the H = lidar_history previous scans, newest first   | / max_range      |
 | [11+M:11+K]    | path hint (path_hint only): cos, sin of the waypoint | -                |
 |                | bearing in the robot frame, path length left         | / POS_SCALE      |
-| [11+K:11+N]    | the pending action (observe_pending only): the one   | action units     |
+| [11+K:11+N']   | the pending action (observe_pending only): the one   | action units     |
 |                | commanded at the last step, executed at this one     |                  |
-|                | then the scan filter's escapes (observe_escape only, | 0..1             |
+| [11+N':11+N]   | the scan filter's escapes (observe_escape only,      | 0..1             |
 |                | `safety.escape_features`)                            |                  |
 | [11+N:13+N]    | goal x, y (world)                                    | / POS_SCALE      |
 | [13+N]         | goal distance                                        | / POS_SCALE      |
 | [14+N:16+N]    | cos e, sin e: goal bearing in the robot frame        | -                |
 
 with M = (1 + H) * L (H = 0 by default: the paper's eq. 19, nothing in between), K = M + 3 with
-the path hint (`planner`), else K = M, and N = K + action_size with observe_pending (else N = K), +
-`safety.escape_size` with observe_escape.
+the path hint (`planner`), else K = M, N' = K + action_size with observe_pending (else N' = K), and
+N = N' + `safety.escape_size` with observe_escape (else N = N').
 
 The goal block is last; `relabel` replaces it for a substitute goal and `relabel_reward` recomputes
 the reward from the observation alone (everything D4 needs is in it).
@@ -173,9 +173,8 @@ def egocentric(obs: jax.Array, layout: ObsLayout) -> jax.Array:
     Not in the paper (its eq. 19 observes the world position and heading): a network that sees only
     this cannot tell where in the arena it is, so what it learns in one layout carries over to the
     next. Kept, in order: the velocity rotated into the robot frame (2), omega, wheel speeds, the
-    collision flag, the lidar (and history), the path hint, the pending action, goal distance, cos e,
-    sin e. Dropped:
-    position, heading, goal x, y.
+    collision flag, the lidar (and history), the path hint, the pending action, the escapes, goal
+    distance, cos e, sin e. Dropped: position, heading, goal x, y.
     """
     h, v, g = layout.heading.start, layout.velocity.start, layout.goal_block.start
     c, s = obs[..., h:h + 1], obs[..., h + 1:h + 2]

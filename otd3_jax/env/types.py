@@ -99,9 +99,12 @@ class EnvParams:
     # learner which action a step's outcome belongs to.
     observe_pending: bool = False
     # Observe what the scan filter sees of the escapes (`safety.escape_features`): for zero and each of
-    # EVADE_DIRECTIONS full-speed translations, the share of the safety horizon it stays clear and its
-    # clearance, from the same scans, odometry and motion prediction as the scan filter. The network can
-    # then tell when the filter would act, and steer before it does. Keeps the scan history.
+    # the full-speed translations (EVADE_DIRECTIONS omni, one unicycle: 18 or 4 entries), the share of
+    # the safety horizon it stays clear and its clearance, from the same scans, odometry and motion
+    # prediction as the scan filter reads at the next step. The network can then tell when the filter
+    # would act, and steer before it does (with realistic sensors' latency, the action chosen from this
+    # observation is filtered one step later, against the next pair). Keeps the scan history. It
+    # describes the scan filter whether or not that filter runs (oracle source, or the filter off).
     observe_escape: bool = False
     # Path hint (not in the paper; see `planner`): observe, and be rewarded along, the direction of a
     # free path to the goal from a geodesic distance field over a path_grid x path_grid grid of the

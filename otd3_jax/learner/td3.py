@@ -5,6 +5,9 @@ loss (`losses.make_td3_losses`)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -24,11 +27,24 @@ def demo_weight(env_steps: jax.Array, cfg: TrainConfig) -> jax.Array:
     return lc.demo_weight * jnp.clip(left, 0.0, 1.0)
 
 
-def make_agent(cfg: TrainConfig, env) -> Agent:
-    """TD3 for `cfg` on `env` (brax `Env`; the prior and the demonstrator need ours with the path hint)."""
+class Pieces(NamedTuple):
+    """What a TD3 agent is built from (`make_agent`; `experiments.bench_train` times each alone)."""
+
+    actor: networks.Actor
+    critic: networks.TwinCritic
+    critic_loss: Callable  # (critic, target actor, target critic params, batch, key) -> (loss, aux)
+    actor_loss: Callable  # (actor params, critic params, batch, demo_weight) -> (loss, aux)
+    a_tx: optax.GradientTransformation
+    c_tx: optax.GradientTransformation
+    demo: Callable | None  # The demonstrator, obs (..., D) -> (..., A), or None.
+    collect: bool  # demo_label=collect: the buffer stores [action | demo(obs) (| keep flag)].
+    keep: bool  # demo_skip_unsafe: the stored keep flag column.
+
+
+def make_pieces(cfg: TrainConfig, env) -> Pieces:
+    """The networks, losses and optimizers of TD3 for `cfg` on `env`."""
     lc = cfg.learner
-    obs_dim, act_dim = env.observation_size, env.action_size
-    hidden = tuple(lc.hidden)
+    act_dim, hidden = env.action_size, tuple(lc.hidden)
     view = networks.view_for(lc.egocentric, env)
     prior = None if lc.action_prior == "none" else networks.hint_follower(
         env, f"learner.action_prior={lc.action_prior!r}")
@@ -43,6 +59,25 @@ def make_agent(cfg: TrainConfig, env) -> Agent:
                                                      demo, lc.smooth_weight, lc.demo_filter, lc.demo_rows)
     a_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.actor_lr))
     c_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.critic_lr))
+    return Pieces(actor, critic, critic_loss, actor_loss, a_tx, c_tx, demo, collect, keep)
+
+
+def split_stored(batch: dict, act_dim: int, collect: bool, keep: bool) -> dict:
+    """A sampled batch with its stored [action | demo | keep] columns split back (demo_label=collect)."""
+    if not collect:
+        return batch
+    stored = batch["action"]
+    batch = dict(batch, action=stored[:, :act_dim], demo=stored[:, act_dim:2 * act_dim])
+    if keep:
+        batch["demo_keep"] = stored[:, 2 * act_dim] > 0.5
+    return batch
+
+
+def make_agent(cfg: TrainConfig, env) -> Agent:
+    """TD3 for `cfg` on `env` (brax `Env`; the prior and the demonstrator need ours with the path hint)."""
+    lc = cfg.learner
+    obs_dim, act_dim = env.observation_size, env.action_size
+    actor, critic, critic_loss, actor_loss, a_tx, c_tx, demo, collect, keep = make_pieces(cfg, env)
 
     def init(key):
         dummy_o, dummy_a = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
@@ -74,12 +109,7 @@ def make_agent(cfg: TrainConfig, env) -> Agent:
         counter's own test, and stays one branch when seeds are vmapped (the counter's would run the
         actor update at every critic update and discard half of them)."""
         k_b, k_n = jax.random.split(key)
-        batch = sample(k_b)
-        if collect:
-            stored = batch["action"]
-            batch = dict(batch, action=stored[:, :act_dim], demo=stored[:, act_dim:2 * act_dim])
-            if keep:
-                batch["demo_keep"] = stored[:, 2 * act_dim] > 0.5
+        batch = split_stored(sample(k_b), act_dim, collect, keep)
         (c_loss, aux), g = jax.value_and_grad(critic_loss, has_aux=True)(
             ts.params["critic"], ts.target["actor"], ts.target["critic"], batch, k_n)
         upd, c_opt = c_tx.update(g, ts.opt["critic"], ts.params["critic"])
