@@ -38,7 +38,8 @@
    observations, the buffer's insert + one batch's sample, and `updates_per_step` gradient updates.
    The parts' sum beside the chunk's step says what fusing them in one program saves or costs. For
    the TD3 family, one update by part the same way (`iters` 20): the critic's loss and gradient (of
-   it the TD3 target), the actor's, clipping + Adam, one batch's sample, and the whole update.
+   it the TD3 target), the actor's, clipping + Adam, one batch's sample, and the whole update (the
+   gradient updates above, per update).
 
 Timings are wall-clock on whatever JAX backend is default (CPU here). The last lines are
 `key=value`: `env_steps_per_s_<N>=`, `updates_per_s_<N>=` for each N, `chunk_compile_s=` (the largest
@@ -154,8 +155,9 @@ def _looped(body: Callable, x: Any, iters: int) -> Callable[[], Any]:
     return lambda: f(x)
 
 
-def _part_shares(cfg, repeats: int) -> dict[str, float]:
-    """Milliseconds per vectorised step of each part of one seed's chunk, timed alone (see 4.)."""
+def _part_shares(cfg, repeats: int) -> tuple[dict[str, float], dict[str, float]]:
+    """Milliseconds per vectorised step of each part of one seed's chunk, timed alone (see 4.), and, for
+    the TD3 family, per gradient update of each part of one update ({} otherwise)."""
     from otd3_jax.learner import networks, train
     from otd3_jax.learner.train import make_trainer, replace_config
 
@@ -191,22 +193,20 @@ def _part_shares(cfg, repeats: int) -> dict[str, float]:
     ups = cfg.learner.updates_per_step
     upd = jax.jit(lambda t, k: jax.lax.scan(tr.update, t, jax.random.split(k, ups * k_steps))[0].params)
     out[f"{ups} gradient updates"] = _best_of(lambda: upd(ts, jax.random.PRNGKey(4)), repeats) / k_steps * 1e3
-    return out
+    if cfg.algo not in ("otd3", "td3"):
+        return out, {}
+    return out, {**_update_parts(cfg, tr, ts, sample, repeats), "the whole update": out[f"{ups} gradient updates"] / ups}
 
 
-def _update_parts(cfg, repeats: int, iters: int = 20) -> dict[str, float]:
-    """Milliseconds per gradient update of each part of one TD3-family update, timed alone (see 4.)."""
+def _update_parts(cfg, tr, ts, sample, repeats: int, iters: int = 20) -> dict[str, float]:
+    """Milliseconds per gradient update of each part of one TD3-family update, timed alone (see 4.), for
+    `_part_shares`' trainer `tr`, its state `ts` (buffer full) and its batch sampler."""
     import optax
 
-    from otd3_jax.learner import losses, td3, train
-    from otd3_jax.learner.train import make_trainer
+    from otd3_jax.learner import losses, td3
 
-    tr = make_trainer(cfg)
     env, lc = tr.env, cfg.learner
     pc = td3.make_pieces(cfg, env)
-    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
-    ts = ts.replace(buffer=ts.buffer.replace(col=jnp.int32(ts.buffer.columns)))  # Full: samples span it all.
-    sample = train.make_sample(cfg, train.goal_fns(cfg, env))
     batch = td3.split_stored(jax.jit(sample)(ts.buffer, jax.random.PRNGKey(3)), env.action_size, pc.collect, pc.keep)
     p, tgt, key = ts.params, ts.target, jax.random.PRNGKey(5)
     ms = lambda body, x: _best_of(_looped(body, x, iters), repeats) / iters * 1e3  # noqa: E731
@@ -217,13 +217,11 @@ def _update_parts(cfg, repeats: int, iters: int = 20) -> dict[str, float]:
     a_grad = lambda x: jax.value_and_grad(pc.actor_loss, has_aux=True)(x[0], p["critic"], x[1], lc.demo_weight)
     g = jax.tree.map(jnp.ones_like, p["critic"])
     c_opt = lambda x: optax.apply_updates(x[0], pc.c_tx.update(x[1], ts.opt["critic"], x[0])[0])  # noqa: E731
-    one = jax.jit(lambda t, k: jax.lax.scan(tr.update, t, jax.random.split(k, iters))[0].params)
     return {"critic loss + gradient": ms(c_grad, (p["critic"], batch)),
             "of it: the TD3 target": ms(target, batch),
             "actor loss + gradient": ms(a_grad, (p["actor"], batch)),
             "clip + Adam (critic)": ms(c_opt, (p["critic"], g)),
-            "one batch sampled": ms(lambda o: sample(ts.buffer, jax.random.PRNGKey(3)), batch["obs"]),
-            "the whole update": _best_of(lambda: one(ts, key), repeats) / iters * 1e3}
+            "one batch sampled": ms(lambda o: sample(ts.buffer, jax.random.PRNGKey(3)), batch["obs"])}
 
 
 def phase_compile(preset: str, seeds: list[int], chunk_steps: int, extra: list[str]) -> dict[str, dict]:
@@ -321,16 +319,15 @@ def bench_phases(args: argparse.Namespace) -> list[str]:
               f"({step_ms:.1f} ms per vectorised step); one evaluation {eval_s:.1f} s", flush=True)
         results += [f"env_steps_per_s_{ns}={steps:.0f}", f"updates_per_s_{ns}={ups:.1f}"]
         if ns == 1:
-            parts = _part_shares(cfg, args.repeats)
+            parts, update_parts = _part_shares(cfg, args.repeats)
             for name, v in parts.items():
                 print(f"    {name:34s} {v:7.2f} ms per step ({100 * v / step_ms:5.1f} % of the chunk's step)")
             total = sum(v for k, v in parts.items() if "without" not in k)
             print(f"    sum of the parts (env step, demonstrator, buffer, updates) {total:.2f} ms against {step_ms:.2f} ms "
                   f"for the chunk's step")
-            if cfg.algo in ("otd3", "td3"):
-                delay = cfg.learner.policy_delay
-                print(f"    one gradient update, by part (the actor's every {delay}th):")
-                for name, v in _update_parts(cfg, args.repeats).items():
+            if update_parts:
+                print(f"    one gradient update, by part (the actor's every {cfg.learner.policy_delay}th):")
+                for name, v in update_parts.items():
                     print(f"      {name:32s} {v:7.2f} ms")
     return results
 

@@ -158,10 +158,10 @@ def _evaluate(path: str, scenarios: list[str], targets: int, copies: int, seeds:
         cfg = validate(merge_overrides(cfg, list(env_overrides), what="env option"))
         before = env_kwargs(trained_cfg)
         changed = {k for k, v in env_kwargs(cfg).items() if before[k] != v}
-        fixed_keys = changed & {"num_beams", "obs_bins", "lidar_history", "action_mode", "path_hint", "path_grid",
-                                "observe_pending", "observe_escape"}
-        if not scripted and fixed_keys:
-            raise ValueError(f"{sorted(fixed_keys)}: these change the observation or action the policy was trained on")
+        refused = changed & {"num_beams", "obs_bins", "lidar_history", "action_mode", "path_hint", "path_grid",
+                             "observe_pending", "observe_escape"}
+        if not scripted and refused:
+            raise ValueError(f"{sorted(refused)}: these change the observation or action the policy was trained on")
     if scripted:  # Before make: building the env already runs (and compiles) array code.
         check_scripted(scripted, cfg.env.path_hint, cfg.env.action_mode)
     fixed = [n for n in scenarios if n not in LAYOUT_LISTS]

@@ -441,9 +441,10 @@ def escape_features(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, 
     """What the scan filter sees of its escapes, (escape_size,) in [0, 1] (arguments as in `scan_clearance`):
     for zero and each of the full-speed body-frame translations (`escape_twists`; the "evade"
     fallback, which `EnvParams` requires with observe_escape), the share of the safety horizon it
-    stays clear (0 unless free after dt), then its clearance beyond robot_radius + safety_margin up to ESCAPE_CAP, over ESCAPE_CAP. The same scans,
-    odometry and motion prediction as the filter's decision: a network that observes them can tell when
-    the filter would replace its twist and which way is open."""
+    stays clear (0 unless free after dt), then its clearance beyond robot_radius + safety_margin up
+    to ESCAPE_CAP, over ESCAPE_CAP. The same scans, odometry and motion prediction as the filter's
+    decision: a network that observes them can tell when the filter would replace its twist and
+    which way is open."""
     bodies = jnp.stack([b for b, _ in escape_twists(params)])
     free, steps, clear = scan_clearance(ranges, prev_ranges, pose, prev_pose, bodies, params)
     share = jnp.where(free, steps, 0).astype(jnp.float32) / params.safety_horizon
