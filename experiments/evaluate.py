@@ -117,8 +117,12 @@ def evaluate_split(path: str, split: str, targets: int = 100, copies: int = 16, 
 def evaluation_overrides(trained_cfg, env_overrides: tuple[str, ...] = ()) -> tuple[str, ...]:
     """The env options an evaluation changes from the policy's training config: `env_overrides`, after
     env.sensor_randomize=false when it trained with randomised sensor levels (a training-time domain
-    randomisation: policies are evaluated at the sensors' nominal levels; a later override still wins)."""
-    return (("env.sensor_randomize=false",) if trained_cfg.env.sensor_randomize else ()) + tuple(env_overrides)
+    randomisation: policies are evaluated at the sensors' nominal levels) and env.filter_off_share=0
+    when it trained with the filter off on some copies (evaluated: on all, or off by override). A later
+    override still wins."""
+    base = (("env.sensor_randomize=false",) if trained_cfg.env.sensor_randomize else ()) + (
+        ("env.filter_off_share=0",) if trained_cfg.env.filter_off_share else ())
+    return base + tuple(env_overrides)
 
 
 def _evaluate(path: str, scenarios: list[str], targets: int, copies: int, seeds: tuple[int, ...], log,

@@ -125,7 +125,7 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
     params, tcfg, policy = load_policy(cfg.run_dir)
     tcfg = validate(merge_overrides(tcfg, ["env.safety_filter=true", "env.safety_source=scan",
                                            f"env.sensors={cfg.sensors}", "env.sensor_randomize=false",
-                                           *cfg.env_overrides],
+                                           "env.filter_off_share=0", *cfg.env_overrides],
                                     what="env option"))
     kw = env_kwargs(tcfg)
     env, oracle = E.make(cfg.scenario, **kw), E.make(cfg.scenario, **dict(kw, safety_source="oracle"))

@@ -637,7 +637,7 @@ def policy_gifs(runs: dict[str, str], scenarios: list[str], out_dir: str, seed: 
       ValueError: no runs or scenarios; a run without a policy.
     """
     import otd3_jax.env
-    from otd3_jax.learner.config import env_kwargs
+    from otd3_jax.learner.config import deployed, env_kwargs
     from otd3_jax.learner.run import load_policy
 
     if not runs or not scenarios:
@@ -649,7 +649,7 @@ def policy_gifs(runs: dict[str, str], scenarios: list[str], out_dir: str, seed: 
         if cfg.num_seeds > 1:
             params = jax.tree.map(lambda x: x[0], params)
         policies[label] = (params, fn)
-        kw = env_kwargs(cfg)
+        kw = env_kwargs(deployed(cfg))
         group = next((g for g in envs if g[0] == kw), None)
         if group is None:
             group = (kw, otd3_jax.env.make(scenarios[0], share_with=tuple(scenarios), **kw), [])

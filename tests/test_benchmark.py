@@ -73,3 +73,7 @@ def test_randomised_sensor_levels_are_evaluated_at_their_nominal_levels():
     cfg = validate(merge_overrides(field, list(over), what="env option"))  # Ideal sensors: valid once not randomised.
     assert cfg.env.sensors == "ideal" and not cfg.env.sensor_randomize
     assert evaluation_overrides(policy_config(OTD3), ("env.safety_filter=false",)) == ("env.safety_filter=false",)
+    mixed = merge_overrides(field, ["env.filter_off_share=0.25"])  # Trained with the filter off on some copies:
+    over = evaluation_overrides(mixed, ("env.safety_filter=false",))  # evaluated on all, or (here) on none.
+    assert over == ("env.sensor_randomize=false", "env.filter_off_share=0", "env.safety_filter=false")
+    assert validate(merge_overrides(mixed, list(over), what="env option")).env.filter_off_share == 0.0

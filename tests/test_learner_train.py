@@ -178,9 +178,12 @@ def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path, monkeypatch
 def test_bad_overrides_fail_before_compiling():
     for bad, word in [("nope=1", "nope"), ("learner.batch_size=-4", "batch_size"), ("algo=ppo", "ppo"),
                       ("learner.discount=1.5", "discount"), ("num_envs=abc", "num_envs"), ("scenario", "key=value"),
-                      ("her.strategy=all", "strategy")]:
+                      ("her.strategy=all", "strategy"),
+                      ("env.filter_off_share=1.5", r"env.filter_off_share=1.5 is invalid: must be in \[0, 1\)")]:
         with pytest.raises(ValueError, match=word):
             parse_overrides([bad])
+    with pytest.raises(ValueError, match=r"0 unless env.safety_filter=true"):  # td3 trains without the filter.
+        parse_overrides(["algo=td3", "env.filter_off_share=0.2"])
     with pytest.raises(ValueError, match="nowhere"):
         T.make_trainer(tiny("scenario=nowhere"))
 

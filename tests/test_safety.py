@@ -546,6 +546,33 @@ def test_step_batch_equals_vmapped_step_with_scan_filter_and_realistic_sensors(r
     assert ends >= n
 
 
+def test_filter_off_share_runs_its_copies_without_the_filter():
+    """env.filter_off_share: each reset draws the flag with that probability (1,000 copies: within 4
+    standard errors); facing a wall 0.3 m ahead at full speed, exactly the copies drawn off keep their
+    asked twist (no override) and the rest are overridden. Share 0 keeps no flag; bad values fail early."""
+    share, n = 0.3, 1000
+    env = make("eval-2", num_beams=72, obs_bins=24, filter_off_share=share, **SCAN)
+    p = env.params
+    st = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(5), n))
+    off = np.asarray(st.pipeline_state.filter_off[:, 0])
+    assert abs(off.mean() - share) < 4 * np.sqrt(share * (1 - share) / n)
+    k = 64
+    es = jax.tree.map(lambda x: x[:k], st.pipeline_state)
+    es = es.replace(peds=es.peds.replace(mask=jnp.zeros_like(es.peds.mask)),
+                    scene=jax.vmap(lambda _: bare_scene(p))(jnp.arange(k)),
+                    pose=jnp.tile(jnp.array([0.55, 4.0, np.pi], jnp.float32), (k, 1)))  # Facing the wall.
+    es = jax.vmap(lambda e: rescanned(env, e))(es)
+    nxt = jax.jit(jax.vmap(env.step))(jax.tree.map(lambda x: x[:k], st).replace(pipeline_state=es),
+                                      jnp.tile(jnp.array([1.0, 0.0, 0.0]), (k, 1)))
+    np.testing.assert_array_equal(np.asarray(nxt.info["overridden"]) > 0, ~off[:k])
+    assert 0 < off[:k].sum() < k
+    assert make("eval-2", num_beams=72, obs_bins=24, **SCAN).reset(jax.random.PRNGKey(0)).pipeline_state.filter_off.shape == (0,)
+    with pytest.raises(ValueError, match=r"filter_off_share=1.0 is invalid: must be in \[0, 1\)"):
+        make("eval-2", filter_off_share=1.0, **SCAN)
+    with pytest.raises(ValueError, match=r"filter_off_share=0.5 needs safety_filter=True"):
+        make("eval-2", filter_off_share=0.5)
+
+
 def test_shielded_action_is_the_filters_twist_as_an_action(scan_env, scan_start):
     """`NavEnv.shielded_action` (learner.demo_shield's labels): an action the filter keeps comes back
     unchanged; one driving into a wall 0.3 m ahead comes back as the twist the filter executes instead,

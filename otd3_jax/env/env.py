@@ -234,7 +234,12 @@ class NavEnv(Env):
         body, wheels = self.executed_twist(es, action)
         overridden = unsafe_kept = jnp.zeros((), bool)
         if p.safety_filter:
-            body, wheels, overridden, unsafe_kept = self._filter(es, body, wheels)
+            filtered = self._filter(es, body, wheels)
+            if p.filter_off_share > 0:  # This copy's episode without the filter: the asked twist, no override.
+                on = ~es.filter_off[0]
+                filtered = (jnp.where(on, filtered[0], body), jnp.where(on, filtered[1], wheels),
+                            filtered[2] & on, filtered[3] & on)
+            body, wheels, overridden, unsafe_kept = filtered
 
         # SUBSTEPS: robot and pedestrians move; collisions checked at every substep (D2).
         sub_dt = p.dt / p.substeps
@@ -472,6 +477,9 @@ class NavEnv(Env):
         noise = jnp.zeros((0,), jnp.float32)
         if p.realistic:  # Drawn from its own seed (a sixth split): the five above stay as they were.
             noise = sensors.levels(fastrand.split(seed, 6)[5], p.sensor_randomize)
+        filter_off = jnp.zeros((0,), bool)
+        if p.filter_off_share > 0:  # A seventh split, for the same reason.
+            filter_off = fastrand.uniform(fastrand.split(seed, 7)[6], (1,)) < p.filter_off_share
         if scan:
             ranges = self._readings(lidar.scan(scene, pose[:2], pose[2], p.num_beams, p.max_range, peds,
                                                p.ped_radius, p.lidar_noise_std, k_noise), k_noise, noise)
@@ -486,6 +494,7 @@ class NavEnv(Env):
         hb = p.num_beams if p.scan_history else 0
         return EnvState(scan_prev=before[:hb], pose_prev=pose[:3 if hb else 0],
                         pending=jnp.zeros((p.action_size if p.realistic else 0,), jnp.float32), sensor_noise=noise,
+                        filter_off=filter_off,
                         lidar_hist=hist, path_field=jnp.zeros((G, G), jnp.float32), pose=pose, twist=z3, wheel_speeds=z3, goal=goal, d0=jnp.linalg.norm(goal - pose[:2]),
                         start=pose[:2], t=jnp.zeros((), jnp.int32), collided=jnp.zeros((), bool), lidar=ranges,
                         scene=scene, peds=peds, scenario=scenario, coefs=coefs, key=key_state)

@@ -66,6 +66,10 @@ class EnvParams:
     # holding the twist. 1 = the next pose only. An action that is not clear over the whole horizon
     # is replaced by the candidate (itself included) that stays clear longest, then farthest.
     safety_horizon: int = 1
+    # Training only: each respawn (and reset) draws, with this probability, that its copy runs without
+    # the filter until its next respawn, so the network meets some of its own collisions while the
+    # other copies learn from the filter's overrides. 0 = the filter on every copy (evaluations use 0).
+    filter_off_share: float = 0.0
     # What the filter's decision reads (D13): "oracle" (privileged: the scene's geometry and the
     # pedestrians' true positions and velocities) or "scan" (the robot's current and previous lidar
     # scans, its twist and odometry only; `otd3_jax.env.safety`).
@@ -154,6 +158,7 @@ class EnvParams:
             ("goal_max_dist", self.goal_max_dist > self.goal_min_dist, "> goal_min_dist"),
             ("safety_margin", self.safety_margin >= 0, ">= 0"),
             ("safety_horizon", 1 <= self.safety_horizon <= 16, "in [1, 16]"),
+            ("filter_off_share", 0 <= self.filter_off_share < 1, "in [0, 1)"),
             ("ped_radius", self.ped_radius > 0, "> 0"),
             ("max_segments", self.max_segments >= 1, ">= 1"),
             ("max_circles", self.max_circles >= 1, ">= 1"),
@@ -186,6 +191,9 @@ class EnvParams:
         if self.observe_escape and self.safety_fallback != "evade":
             raise ValueError(f"EnvParams.observe_escape=True needs safety_fallback='evade' (got "
                              f"{self.safety_fallback!r}): the observed escapes are the evasive filter's candidates")
+        if self.filter_off_share > 0 and not self.safety_filter:
+            raise ValueError(f"EnvParams.filter_off_share={self.filter_off_share} needs safety_filter=True: it "
+                             "turns the filter off for a share of the copies")
         if self.safety_horizon > 1 and self.safety_fallback != "evade":
             raise ValueError(f"EnvParams.safety_horizon={self.safety_horizon} needs safety_fallback='evade' "
                              f"(got {self.safety_fallback!r}); 'stop' checks the next pose only")
@@ -315,6 +323,7 @@ class EnvState:
     pose_prev: jax.Array  # (3,) or (0,)
     pending: jax.Array  # (action_size,) the action executed at the next step (realistic: latency), or (0,).
     sensor_noise: jax.Array  # (sensors.NUM_LEVELS,) this episode's noise levels (realistic), or (0,).
+    filter_off: jax.Array  # (1,) bool: this copy runs without the filter until its next respawn (filter_off_share > 0), or (0,).
     scene: Scene
     peds: Pedestrians
     scenario: ScenarioData

@@ -43,6 +43,9 @@ class EnvConfig:
     safety_margin: float = 0.05
     safety_fallback: str = "stop"  # D6 stop (hold pose, the paper) | evade (step away from pedestrians).
     safety_horizon: int = 1  # evade: actions of look-ahead at pedestrians (1 = the next pose only).
+    # Training only: the share of respawns whose copy then runs without the filter (its own collisions
+    # learned), the rest with it; every evaluation runs the filter on all copies (or none).
+    filter_off_share: float = 0.0
     # What the filter reads (D13): oracle (privileged: the simulator's geometry and pedestrians) |
     # scan (the robot's current and previous lidar scans, own twist and odometry; `env.safety`).
     safety_source: str = "oracle"
@@ -322,6 +325,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("env.sensors", cfg.env.sensors in SENSOR_MODELS, f"one of {SENSOR_MODELS}", cfg.env.sensors)
     _check("env.sensor_randomize", not cfg.env.sensor_randomize or cfg.env.sensors == "realistic",
            f"false unless env.sensors='realistic' (got sensors={cfg.env.sensors!r})", cfg.env.sensor_randomize)
+    _check("env.filter_off_share", 0.0 <= cfg.env.filter_off_share < 1.0, "in [0, 1)", cfg.env.filter_off_share)
+    _check("env.filter_off_share", cfg.env.filter_off_share == 0.0 or cfg.env.safety_filter,
+           "0 unless env.safety_filter=true (it turns the filter off for a share of the copies)",
+           cfg.env.filter_off_share)
     L = cfg.learner
     _check("learner.hidden", len(L.hidden) >= 1 and all(h >= 1 for h in L.hidden), "a non-empty list of widths >= 1", L.hidden)
     _check("learner.batch_size", L.batch_size >= 1, ">= 1", L.batch_size)
@@ -546,6 +553,14 @@ def from_yaml(path: str) -> TrainConfig:
     except OSError as e:
         raise ValueError(f"config file {path}: cannot be read ({e.strerror or e})") from None
     return validate(cfg)
+
+
+def deployed(cfg: TrainConfig) -> TrainConfig:
+    """`cfg` as its policy runs outside training: the filter on every copy (env.filter_off_share=0, a
+    training-time mix); evaluations, exports and figures build their envs from this."""
+    if not cfg.env.filter_off_share:
+        return cfg
+    return dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, filter_off_share=0.0))
 
 
 def env_kwargs(cfg: TrainConfig) -> dict[str, Any]:

@@ -31,7 +31,7 @@ from flax import struct
 import otd3_jax.env
 from otd3_jax import evaluate as protocol
 from otd3_jax.learner import buffer, dqn, td3
-from otd3_jax.learner.config import TrainConfig, env_kwargs, eval_scenario_of, scenario_names, validate
+from otd3_jax.learner.config import TrainConfig, deployed, env_kwargs, eval_scenario_of, scenario_names, validate
 from otd3_jax.learner.dqn import epsilon  # noqa: F401  (public here too: train.epsilon)
 from otd3_jax.learner.losses import n_step_batch
 from otd3_jax.learner.relabel import GoalFns, relabel_batch
@@ -130,7 +130,7 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
                          f"divisible by the number of devices ({ndev})")
     env = build_env(cfg, cfg.scenario) if env is None else env
     own_eval = eval_env is None and hasattr(env, "scenario")
-    eval_env = (build_env(cfg, eval_scenario_of(cfg)) if own_eval
+    eval_env = (build_env(deployed(cfg), eval_scenario_of(cfg)) if own_eval
                 else (eval_env or env))
     fns = goal_fns(cfg, env)
     stages = curriculum_stages(cfg, env)
