@@ -510,8 +510,9 @@ NAMED_PRESETS["otd3-field"] = [*NAMED_PRESETS["otd3-plus"], "env.safety_source=s
 # elsewhere the critic, which learns an override as a collision, alone moves the actor. Chosen on the
 # dev split (docs/experiments.md, "Three training levers").
 NAMED_PRESETS["otd3-field-skip"] = [*NAMED_PRESETS["otd3-field"], "learner.demo_skip_unsafe=true"]
-# otd3-field observing the scan filter's escapes (env.observe_escape): on two dev seeds the network alone
-# gained 7 points on eval-3 and the filter acted ~40 % less often (docs/experiments.md); 3 seeds next.
+# otd3-field observing the scan filter's escapes (env.observe_escape), chosen on the dev split: the network
+# alone gains there, and on the test split the filter acts a third less often at the same success
+# (docs/experiments.md). The reported field policy.
 NAMED_PRESETS["otd3-field-escape"] = [*NAMED_PRESETS["otd3-field"], "env.observe_escape=true"]
 
 
