@@ -118,14 +118,14 @@ def agreement(cfg: AgreementConfig) -> dict[str, int]:
     import jax.numpy as jnp
 
     import otd3_jax.env as E
+    from experiments.evaluate import evaluation_overrides
     from otd3_jax.env import lidar, safety
     from otd3_jax.learner.config import env_kwargs, merge_overrides, validate
     from otd3_jax.learner.run import load_policy
 
     params, tcfg, policy = load_policy(cfg.run_dir)
-    tcfg = validate(merge_overrides(tcfg, ["env.safety_filter=true", "env.safety_source=scan",
-                                           f"env.sensors={cfg.sensors}", "env.sensor_randomize=false",
-                                           "env.filter_off_share=0", *cfg.env_overrides],
+    tcfg = validate(merge_overrides(tcfg, list(evaluation_overrides(tcfg, (
+        "env.safety_filter=true", "env.safety_source=scan", f"env.sensors={cfg.sensors}", *cfg.env_overrides))),
                                     what="env option"))
     kw = env_kwargs(tcfg)
     env, oracle = E.make(cfg.scenario, **kw), E.make(cfg.scenario, **dict(kw, safety_source="oracle"))

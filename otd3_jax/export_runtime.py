@@ -233,8 +233,9 @@ class Policy:
         against the previous call's scan and pose (or `prev_ranges`, `prev_pose` when given, both
         or neither; the first call after `reset_filter` uses the current ones: nothing moves, where
         the env holds a second reading of the standing robot's scan: pass the sensor's previous
-        frame to match it). `last_overridden` says whether the filter replaced the twist. An oracle filter (the simulator's truth) is not
-        part of this: a robot has no equivalent of it (docs/deploy.md).
+        frame to match it). `last_overridden` says whether the filter replaced the twist. An oracle
+        filter (the simulator's truth) is not part of this: a robot has no equivalent of it
+        (docs/deploy.md).
         """
         body, wheels = self._execute(action)
         env = self.metadata["env"]

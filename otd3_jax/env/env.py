@@ -234,12 +234,12 @@ class NavEnv(Env):
         body, wheels = self.executed_twist(es, action)
         overridden = unsafe_kept = jnp.zeros((), bool)
         if p.safety_filter:
-            filtered = self._filter(es, body, wheels)
+            safe_body, safe_wheels, overridden, unsafe_kept = self._filter(es, body, wheels)
             if p.filter_off_share > 0:  # This copy's episode without the filter: the asked twist, no override.
                 on = ~es.filter_off[0]
-                filtered = (jnp.where(on, filtered[0], body), jnp.where(on, filtered[1], wheels),
-                            filtered[2] & on, filtered[3] & on)
-            body, wheels, overridden, unsafe_kept = filtered
+                safe_body, safe_wheels = jnp.where(on, safe_body, body), jnp.where(on, safe_wheels, wheels)
+                overridden, unsafe_kept = overridden & on, unsafe_kept & on
+            body, wheels = safe_body, safe_wheels
 
         # SUBSTEPS: robot and pedestrians move; collisions checked at every substep (D2).
         sub_dt = p.dt / p.substeps
