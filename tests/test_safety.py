@@ -94,11 +94,24 @@ def test_moving_pedestrians_without_changing_the_scans_changes_no_decision(scan_
 
 
 # ------------------------------------------------------------------ behaviour, on the filter itself
-def _scan_with_ped(p, scene, pose, x):
-    """The ideal scan from `pose` (3,) in `scene` with one pedestrian standing at (x, 4.0)."""
-    peds = make("eval-2").reset(jax.random.PRNGKey(0)).pipeline_state.peds
-    peds = peds.replace(pos=jnp.zeros_like(peds.pos).at[0].set([x, 4.0]), mask=jnp.arange(peds.mask.shape[0]) < 1)
-    return lidar.scan(scene, pose[:2], pose[2], p.num_beams, p.max_range, peds, p.ped_radius)
+@functools.lru_cache(maxsize=None)
+def _ped_slots():
+    """eval-2's pedestrian slots, from one reset: the scans below place the first of them by hand."""
+    return make("eval-2").reset(jax.random.PRNGKey(0)).pipeline_state.peds
+
+
+def _ped_scanner(p, scene, pose):
+    """A jitted x -> the ideal scan (num_beams,) from `pose` (3,) in `scene` with one pedestrian standing
+    at (x, 4.0): one program for every x (scanned eagerly, op by op, each scan took seconds)."""
+    peds = _ped_slots()
+
+    @jax.jit
+    def scan(x):
+        at = peds.replace(pos=jnp.zeros_like(peds.pos).at[0].set(jnp.stack([x, jnp.float32(4.0)])),
+                          mask=jnp.arange(peds.mask.shape[0]) < 1)
+        return lidar.scan(scene, pose[:2], pose[2], p.num_beams, p.max_range, at, p.ped_radius)
+
+    return lambda x: scan(jnp.float32(x))
 
 
 def test_scan_filter_evades_a_pedestrian_seen_walking_in_two_scans():
@@ -108,9 +121,7 @@ def test_scan_filter_evades_a_pedestrian_seen_walking_in_two_scans():
     scene = bare_scene(p)
     pose = jnp.array([4.0, 4.0, 0.3])
 
-    def scan_with_ped(x):
-        return _scan_with_ped(p, scene, pose, x)
-
+    scan_with_ped = _ped_scanner(p, scene, pose)
     f = jax.jit(lambda r, rp, b: safety.scan_filter(r, rp, pose, pose, b, wheels_of(b, p), p))
     zero = jnp.zeros(3)
     b, _, over, _ = f(scan_with_ped(5.45), scan_with_ped(5.45), zero)
@@ -132,11 +143,15 @@ def test_scan_filter_stops_for_a_wall_ahead(fallback):
     p = make("eval-2", safety_filter=True, safety_source="scan", safety_fallback=fallback).params
     scene = bare_scene(p)
     body = jnp.array([0.5, 0.0, 0.0])
-    f = jax.jit(lambda r, q: safety.scan_filter(r, r, q, q, body, wheels_of(body, p), p))
+
+    @jax.jit  # One program for the 49 poses (scanned eagerly, op by op, they took ~40 s).
+    def f(q):
+        r = lidar.scan(scene, q[:2], q[2], p.num_beams, p.max_range)
+        return safety.scan_filter(r, r, q, q, body, wheels_of(body, p), p)
+
     for x in np.linspace(0.3, 1.5, 49):
         q = jnp.array([x, 3.0, np.pi])  # Heading -x, at the wall x = 0.
-        r = lidar.scan(scene, q[:2], q[2], p.num_beams, p.max_range)
-        b, w, over, _ = f(r, q)
+        b, w, over, _ = f(q)
         after = x - 0.5 * p.dt
         if after >= 0.25 + 1e-3:
             assert not bool(over) and np.allclose(b, body), x
@@ -207,9 +222,7 @@ def test_pedestrian_walking_at_the_robot_is_evaded_with_realistic_sensors():
     scene = bare_scene(p)
     pose = jnp.array([4.0, 4.0, 0.3])
 
-    def scan_with_ped(x):
-        return _scan_with_ped(p, scene, pose, x)
-
+    scan_with_ped = _ped_scanner(p, scene, pose)
     zero = jnp.zeros(3)
     f = jax.jit(jax.vmap(lambda r, rp: safety.scan_filter(r, rp, pose, pose, zero, zero, p)))
     near, before = realistic_readings(scan_with_ped(4.75), p, 20, 0), realistic_readings(scan_with_ped(4.9), p, 20, 500)
@@ -291,16 +304,22 @@ def test_static_walls_and_a_post_are_not_read_as_moving(sensors_, occluded):
     p = dataclasses.replace(make("eval-2", **SCAN, sensors=sensors_, scan_motion="segments").params,
                             scan_centroid_deadband=occluded, scan_occluded_segments=occluded)
     rng = np.random.default_rng(0)
-    moved, candidates = 0, 0
-    for i in range(20):
-        q0 = jnp.asarray([rng.uniform(0.8, 1.6), rng.uniform(0.8, 1.6), rng.uniform(-np.pi, np.pi)], jnp.float32)
-        q1 = q0 + jnp.asarray([0.125 * np.cos(q0[2]), 0.125 * np.sin(q0[2]), 0.1], jnp.float32)
+
+    @jax.jit  # One program for the 20 pairs (run eagerly, op by op, they took ~40 s).
+    def pair(q0, q1, i):
         r0, r1 = scan_of_discs(p, q0, [(2.4, 2.2, 0.1)]), scan_of_discs(p, q1, [(2.4, 2.2, 0.1)])
         if sensors_ == "realistic":
             r0, r1 = realistic_readings(r0, p, 1, 2 * i)[0], realistic_readings(r1, p, 1, 2 * i + 1)[0]
         v, _ = safety.segment_motion(r1, r0, q1, q0, p)
-        moved += int(jnp.any(v != 0.0))
-        candidates += int(jnp.sum(safety.segments(r1, q1, p)[3]))
+        return jnp.any(v != 0.0), jnp.sum(safety.segments(r1, q1, p)[3])
+
+    moved, candidates = 0, 0
+    for i in range(20):
+        q0 = jnp.asarray([rng.uniform(0.8, 1.6), rng.uniform(0.8, 1.6), rng.uniform(-np.pi, np.pi)], jnp.float32)
+        q1 = q0 + jnp.asarray([0.125 * np.cos(q0[2]), 0.125 * np.sin(q0[2]), 0.1], jnp.float32)
+        m, c = pair(q0, q1, jnp.uint32(i))
+        moved += int(m)
+        candidates += int(c)
     assert moved == 0
     assert candidates >= 20  # The post is a candidate (it could have moved), so the check can fail.
 
