@@ -179,7 +179,10 @@ def test_bad_overrides_fail_before_compiling():
     for bad, word in [("nope=1", "nope"), ("learner.batch_size=-4", "batch_size"), ("algo=ppo", "ppo"),
                       ("learner.discount=1.5", "discount"), ("num_envs=abc", "num_envs"), ("scenario", "key=value"),
                       ("her.strategy=all", "strategy"),
-                      ("env.filter_off_share=1.5", r"env.filter_off_share=1.5 is invalid: must be in \[0, 1\)")]:
+                      ("env.filter_off_share=1.5", r"env.filter_off_share=1.5 is invalid: must be in \[0, 1\)"),
+                      # EnvParams' own checks, run by the config's validation before any env is built.
+                      ("env.safety_margin=-1", r"EnvParams.safety_margin=-1.0 is invalid: must be >= 0"),
+                      ("env.lidar_history=9", r"EnvParams.lidar_history=9 is invalid: must be in \[0, 8\]")]:
         with pytest.raises(ValueError, match=word):
             parse_overrides([bad])
     with pytest.raises(ValueError, match=r"0 unless env.safety_filter=true"):  # td3 trains without the filter.
