@@ -35,8 +35,7 @@ RUNTIME_NAME = "otd3_runtime.py"  # The NumPy runtime's name next to an exported
 
 def env_params(cfg: config.TrainConfig) -> EnvParams:
     """The static env parameters a policy trained with (robot, lidar, filter, path hint), no scenario."""
-    fields = {f.name for f in dataclasses.fields(EnvParams)}
-    return EnvParams(**{k: v for k, v in config.env_kwargs(config.deployed(cfg)).items() if k in fields})
+    return config.env_params(config.deployed(cfg))
 
 
 def observation_entries(p: EnvParams) -> list[dict]:

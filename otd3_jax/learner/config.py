@@ -400,17 +400,17 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("curriculum.first_episodes", cfg.curriculum.first_episodes is None or cfg.curriculum.first_episodes >= 0,
            ">= 0 or null (legacy; use first_fraction)", cfg.curriculum.first_episodes)
     _check_distributed(cfg)
-    _check_env_params(cfg)
+    env_params(cfg)  # EnvParams' own range checks, before any env is built or traced.
     return cfg
 
 
-def _check_env_params(cfg: TrainConfig) -> None:
-    """EnvParams' own range checks on the config's env options, before any env is built or traced (the
-    scenario's capacities at their defaults: `env.make` sets them, and checks again)."""
+def env_params(cfg: TrainConfig):
+    """The static EnvParams of the config's env options (robot, lidar, filter, path hint), no scenario:
+    its capacities at their defaults (`env.make` sets them from the scenarios, and checks again)."""
     from otd3_jax.env.types import EnvParams
 
     fields = {f.name for f in dataclasses.fields(EnvParams)}
-    EnvParams(**{k: v for k, v in env_kwargs(cfg).items() if k in fields})
+    return EnvParams(**{k: v for k, v in env_kwargs(cfg).items() if k in fields})
 
 
 def _check_distributed(cfg: TrainConfig) -> None:
