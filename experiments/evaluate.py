@@ -14,7 +14,8 @@ run's env options, which need env.path_hint; the planner alone, without learning
 dynamic-window local planner of `otd3_jax.dwa`, heading for the hint's waypoint when the run has it),
 and env.<option>=<value> to evaluate under other env options than the policy trained with (e.g.
 env.safety_fallback=evade, env.lidar_noise_std=0.02; the observation layout must stay the same, so
-num_beams, obs_bins, lidar_history, action_mode, path_hint, path_grid, observe_pending and observe_escape are refused).
+num_beams, obs_bins, lidar_history, action_mode, path_hint, path_grid, observe_pending, observe_escape and
+escape_after_pending are refused).
 Writes <out_dir>/<scenario>/table.md and table.csv and prints each table. The policy runs with the
 env options it was trained with (safety filter included) unless env.* says otherwise; each table
 states the share of actions the filter replaced (override_rate), and every metric is pooled over the
@@ -163,7 +164,7 @@ def _evaluate(path: str, scenarios: list[str], targets: int, copies: int, seeds:
         before = env_kwargs(trained_cfg)
         changed = {k for k, v in env_kwargs(cfg).items() if before[k] != v}
         refused = changed & {"num_beams", "obs_bins", "lidar_history", "action_mode", "path_hint", "path_grid",
-                             "observe_pending", "observe_escape"}
+                             "observe_pending", "observe_escape", "escape_after_pending"}
         if not scripted and refused:
             raise ValueError(f"{sorted(refused)}: these change the observation or action the policy was trained on")
     if scripted:  # Before make: building the env already runs (and compiles) array code.

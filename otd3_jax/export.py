@@ -161,7 +161,7 @@ def metadata(cfg: config.TrainConfig, hidden: list[int], source: dict) -> dict:
             "safety_source": p.safety_source, "sensors": p.sensors,
             "scan_filter": {"sectors": safety.sectors(p), "gate_speed": safety.GATE_SPEED,
                             "tolerance": safety.TOLERANCE, "evade_directions": safety.EVADE_DIRECTIONS,
-                            "escape_cap": safety.ESCAPE_CAP,
+                            "escape_cap": safety.ESCAPE_CAP, "escape_after_pending": p.escape_after_pending,
                             "deadband_sigmas": safety.DEADBAND_SIGMAS, "rate_order": safety.rate_order(p),
                             "range_noise": [float(v) for v in safety.range_noise_spec(p)],
                             "motion": p.scan_motion, "despike": p.despikes_scans, "half_beam_sectors": True,

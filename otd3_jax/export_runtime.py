@@ -161,7 +161,7 @@ class Policy:
           history: (lidar_history, L) previous *pooled* scans in metres, newest first (lidar_history > 0);
           waypoint: (2,) m and path_length: m, the path hint's aim and path cost left (path_hint only);
           pending: (action_size,) the action commanded at the last step, which the base executes now
-            (observe_pending only; zero right after a reset).
+            (observe_pending, or escapes observed after it; zero right after a reset).
           prev_ranges: (num_beams,) m and prev_pose: (x, y, heading), the previous raw scan and its
             odometry pose (observe_escape only: the scan filter's view of its escapes, built from
             this scan and that one; both or neither); default: those of the last call (after
@@ -205,8 +205,14 @@ class Policy:
         if esc[1] > esc[0]:
             now, here = self.clean_scan(ranges), np.array([x, y, heading], np.float64)
             before, there = self._previous(prev_ranges, prev_pose, self._seen, now, here)
+            flt, lead = self.scan_filter(), None
+            if flt.escape_after_pending:  # The chosen action starts after the pending one.
+                if pending is None:
+                    raise ValueError("this policy's escapes start after the pending action: pass pending=the "
+                                     "action commanded at the last step (docs/deploy.md)")
+                lead = self._execute(np.asarray(pending, np.float64).reshape(-1))[0]
             self._seen = (now, here)
-            parts.append(list(self.scan_filter().escape_features(now, before, here, there)))
+            parts.append(list(flt.escape_features(now, before, here, there, lead)))
         gx, gy = (float(v) for v in goal)
         parts.append([gx / sc["position"], gy / sc["position"], np.hypot(gx - x, gy - y) / sc["position"],
                       *bearing(gx, gy)])
@@ -334,6 +340,8 @@ class ScanFilter:
         self.radius = float(env["robot_radius"])
         self.directions = int(sf["evade_directions"])
         self.escape_cap = float(sf.get("escape_cap", 1.0))  # Observed escapes (observe_escape) only.
+        # The escapes start after the pending action (exports before 2026-12-24: no such option).
+        self.escape_after_pending = bool(sf.get("escape_after_pending", False))
         # Exports written before the deadband (2026-12-18) have no deadband: noise-free sensors.
         self.deadband = float(sf.get("deadband_sigmas", 0.0))
         self.order = int(sf.get("rate_order", 1))  # Before it: the sector's nearest return.
@@ -447,12 +455,15 @@ class ScanFilter:
         confirmed = (ranges < self.rmax) & (ranges >= self.radius) & (ranges >= np.repeat(before[:, 0], per) - gate)
         return np.repeat(rate, per), confirmed
 
-    def clearance(self, ranges, prev, pose, prev_pose, bodies) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(free, steps clear, clearance), each (C,), for body twists (C, 3) (`safety.scan_clearance`)."""
+    def clearance(self, ranges, prev, pose, prev_pose, bodies, lead=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(free, steps clear, clearance), each (C,), for body twists (C, 3) (`safety.scan_clearance`); `lead`
+        (3,): a body twist held for one dt before they start (every check one dt later), or None."""
         if self.despike:
             ranges, prev = self.bridged(ranges)[0], self.bridged(prev)[0]
         twist = bodies.T
-        poses = [integrate(np.broadcast_to(pose[:, None], twist.shape), twist, self.dt)]
+        t0 = 0.0 if lead is None else self.dt
+        start = pose if lead is None else integrate(pose, np.asarray(lead, np.float64), self.dt)
+        poses = [integrate(np.broadcast_to(start[:, None], twist.shape), twist, self.dt)]
         for _ in range(1, self.horizon):
             poses.append(integrate(poses[-1], twist, self.dt))
         rate, confirmed = self.motion(ranges, prev, pose, prev_pose)
@@ -467,10 +478,10 @@ class ScanFilter:
             d2 = (qx[:, None] - wx) ** 2 + (qy[:, None] - wy) ** 2
             return np.min(np.where(confirmed, d2, 1e6), axis=-1)
 
-        now = gap2(poses[0][0], poses[0][1], ranges)
+        now = gap2(poses[0][0], poses[0][1], ranges + rate * t0, t0)
         free = np.sqrt(now) >= self.need
         if self.fallback == "evade":
-            rows = np.stack([gap2(q[0], q[1], ranges + rate * (k + 1) * self.dt, (k + 1) * self.dt)
+            rows = np.stack([gap2(q[0], q[1], ranges + rate * ((k + 1) * self.dt + t0), (k + 1) * self.dt + t0)
                              for k, q in enumerate(poses)])
             rows[0] = np.minimum(rows[0], now)
         else:
@@ -487,10 +498,12 @@ class ScanFilter:
             out.append(execute(np.array([np.cos(a), np.sin(a), 0.0][:size]), self.action))
         return out
 
-    def escape_features(self, ranges, prev, pose, prev_pose) -> np.ndarray:
+    def escape_features(self, ranges, prev, pose, prev_pose, lead=None) -> np.ndarray:
         """`safety.escape_features`: for zero and each escape translation, the share of the horizon it
-        stays clear (0 unless free after dt), then its clearance beyond the margin up to escape_cap over it."""
-        free, steps, clear = self.clearance(ranges, prev, pose, prev_pose, np.stack([b for b, _ in self.escapes()]))
+        stays clear (0 unless free after dt), then its clearance beyond the margin up to escape_cap over it;
+        `lead` (3,): the pending body twist they start after (escape_after_pending), or None."""
+        free, steps, clear = self.clearance(ranges, prev, pose, prev_pose, np.stack([b for b, _ in self.escapes()]),
+                                            lead)
         share = np.where(free, steps, 0) / self.horizon
         return np.concatenate([share, np.clip(clear - self.need, 0.0, self.escape_cap) / self.escape_cap])
 

@@ -466,12 +466,15 @@ def test_runtime_observes_the_pending_action(tmp_path):
 
 
 @pytest.mark.slow
-def test_runtime_observes_the_scan_filters_escapes(tmp_path):
+@pytest.mark.parametrize("after_pending", [False, True])
+def test_runtime_observes_the_scan_filters_escapes(tmp_path, after_pending):
     """env.observe_escape=true: `Policy.observation` builds the escapes from the scan and the previous
     one (NumPy `ScanFilter.escape_features`) as the env does, within 1e-5, over a few steps of a
-    crowded scenario with realistic sensors."""
+    crowded scenario with realistic sensors; with env.escape_after_pending=true, from where the pending
+    action (passed as `pending`) takes the robot."""
     cfg = policy_config(os.path.join(PRETRAINED, "otd3-field"))
-    cfg = C.validate(C.merge_overrides(cfg, ["num_seeds=1", "env.observe_escape=true", "env.sensor_randomize=false"]))
+    cfg = C.validate(C.merge_overrides(cfg, ["num_seeds=1", "env.observe_escape=true", "env.sensor_randomize=false",
+                                             f"env.escape_after_pending={str(after_pending).lower()}"]))
     env = E.make("eval-3", share_with=("eval-3",), **C.env_kwargs(cfg))
     lay = env.layout
     actor = Actor(tuple(cfg.learner.hidden), 3)
@@ -494,5 +497,14 @@ def test_runtime_observes_the_scan_filters_escapes(tmp_path):
             built = pol.observation(position=es.pose[i, :2], heading=es.pose[i, 2], velocity=es.twist[i, :2],
                                     omega=es.twist[i, 2], wheels=es.wheel_speeds[i], ranges=es.lidar[i],
                                     goal=es.goal[i], history=np.asarray(es.lidar_hist)[i], waypoint=aim[i],
-                                    path_length=length[i], prev_ranges=es.scan_prev[i], prev_pose=es.pose_prev[i])
+                                    path_length=length[i], prev_ranges=es.scan_prev[i], prev_pose=es.pose_prev[i],
+                                    pending=es.pending[i] if after_pending else None)
             np.testing.assert_allclose(built, np.asarray(st.obs)[i], rtol=0, atol=TOL)
+    if after_pending:  # The escapes depend on the pending action, which must be given.
+        kw = dict(position=es.pose[0, :2], heading=es.pose[0, 2], velocity=es.twist[0, :2], omega=es.twist[0, 2],
+                  wheels=es.wheel_speeds[0], ranges=es.lidar[0], goal=es.goal[0], history=np.asarray(es.lidar_hist)[0],
+                  waypoint=aim[0], path_length=length[0], prev_ranges=es.scan_prev[0], prev_pose=es.pose_prev[0])
+        still = pol.observation(**kw, pending=np.zeros(3))
+        assert np.abs(still[lay.escape] - np.asarray(st.obs)[0][lay.escape]).max() > 1e-3
+        with pytest.raises(ValueError, match="pending"):
+            pol.observation(**kw)

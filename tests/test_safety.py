@@ -702,3 +702,21 @@ def test_observed_escapes_say_which_way_is_open():
     assert room[5] > room[1]
     lay = O.ObsLayout.of(p)
     assert lay.escape.stop - lay.escape.start == 18 and lay.goal_block.start == lay.escape.stop
+
+
+def test_escapes_after_the_pending_action_start_where_it_takes_the_robot():
+    """env.escape_after_pending: the escapes start after the pending twist (one dt), the returns
+    predicted to then. With a zero pending twist among standing returns nothing changes (the same
+    features bit for bit); with a pending twist at a wall 0.35 m ahead, standing still afterwards is no
+    longer clear (the robot is then 0.225 m from it, inside the 0.25 m margin), and the room left
+    everywhere shrinks (the NumPy runtime's agreement: tests/test_export.py)."""
+    p = make("eval-2", safety_filter=True, safety_source="scan", safety_fallback="evade", observe_escape=True).params
+    q = jnp.array([0.35, 3.0, np.pi])  # Heading -x, the wall x = 0 0.35 m ahead.
+    r = lidar.scan(bare_scene(p), q[:2], q[2], p.num_beams, p.max_range)
+    feats = jax.jit(lambda r, q, lead: safety.escape_features(r, r, q, q, p, lead))
+    now = np.asarray(jax.jit(lambda r, q: safety.escape_features(r, r, q, q, p))(r, q))
+    np.testing.assert_array_equal(np.asarray(feats(r, q, jnp.zeros(3))), now)
+    at_wall = jnp.array([0.5, 0.0, 0.0])  # Body frame: straight ahead, at the wall.
+    after = np.asarray(feats(r, q, at_wall))
+    assert now[0] == 1.0 and after[0] == 0.0  # Zero: clear now, inside the margin after the pending step.
+    assert np.all(after[9:] <= now[9:]) and after[9 + 5] < now[9 + 5]  # Less room, behind too.

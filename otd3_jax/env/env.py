@@ -505,7 +505,10 @@ class NavEnv(Env):
             guide = observation.guide_features(es.pose, *self._guide(es, es.pose))
         escape = None
         if self.params.observe_escape:
-            escape = safety.escape_features(es.lidar, es.scan_prev, es.pose, es.pose_prev, self.params)
+            # The pending action executes next (realistic sensors' latency): the chosen one starts after it.
+            lead = (kinematics.execute(es.pending, self.params)[0]
+                    if self.params.escape_after_pending and sensors.LATENCY else None)
+            escape = safety.escape_features(es.lidar, es.scan_prev, es.pose, es.pose_prev, self.params, lead)
         return observation.observe(es.pose, es.twist, es.wheel_speeds, es.collided, es.lidar, es.goal, self.params,
                                    es.lidar_hist, guide, es.pending, escape)
 

@@ -358,7 +358,8 @@ def segment_motion(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, p
 
 
 def scan_clearance(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, prev_pose: jax.Array,
-                   bodies: jax.Array, params: EnvParams) -> tuple[jax.Array, jax.Array, jax.Array]:
+                   bodies: jax.Array, params: EnvParams, lead: jax.Array | None = None
+                   ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(free, steps clear, clearance), each (C,), for candidate twists bodies (C, 3), from the scans alone.
 
     Args:
@@ -367,6 +368,9 @@ def scan_clearance(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, p
         scan and pose right after a reset: nothing moves).
       pose, prev_pose: (3,) odometry poses x, y, heading of the two scans.
       bodies: (C, 3) body twists, each held for safety_horizon actions.
+      lead: (3,) a body twist held for one dt before the candidates start (the pending action of
+        realistic sensors' latency, `escape_features`), or None: they start now. With it every check
+        below happens one dt later, the returns predicted to then ("now" becomes "after dt").
     Returns:
       free: the pose after dt keeps robot_radius + safety_margin from every confirmed return as it is
       now; steps: the leading actions (0..H) with that margin kept from the returns where "evade"
@@ -377,7 +381,8 @@ def scan_clearance(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, p
     if p.despikes_scans:  # Single-beam outliers bridged before anything reads the scans.
         ranges, prev_ranges = bridged(ranges, p)[0], bridged(prev_ranges, p)[0]
     need = p.robot_radius + p.safety_margin
-    first, px, py = predicted_poses(pose, bodies, p)
+    start = pose if lead is None else kinematics.integrate(pose, lead, p.dt)
+    first, px, py = predicted_poses(start, bodies, p)
     rate, confirmed = scan_motion(ranges, prev_ranges, pose, prev_pose, p)
     if p.scan_motion != "rate":
         vel, assoc = segment_motion(ranges, prev_ranges, pose, prev_pose, p)
@@ -401,10 +406,15 @@ def scan_clearance(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, p
         d2 = (qx[..., None] - wx) ** 2 + (qy[..., None] - wy) ** 2
         return jnp.minimum(jnp.min(d2, axis=-1), cap)
 
-    now = gap2(first[0], first[1], ranges)  # (C,) squared
+    if lead is None:
+        now = gap2(first[0], first[1], ranges)  # (C,) squared
+    else:  # The returns where they will be when the candidates start.
+        now = gap2(first[0], first[1], ranges + rate * p.dt, None if p.scan_motion == "rate" else p.dt)
     free = jnp.sqrt(now) >= need
     if p.safety_fallback == "evade":
         ahead = jnp.arange(1, p.safety_horizon + 1, dtype=jnp.float32)[:, None] * p.dt  # (H, 1)
+        if lead is not None:
+            ahead = ahead + p.dt
         # Along the beam's line: a return predicted past the sensor goes on to the other side (a walker
         # keeps walking), rather than stopping at the robot's start, where every candidate would tie.
         rng = ranges[None, :] + rate[None, :] * ahead  # (H, num_beams)
@@ -437,16 +447,17 @@ def escape_size(params: EnvParams) -> int:
 
 
 def escape_features(ranges: jax.Array, prev_ranges: jax.Array, pose: jax.Array, prev_pose: jax.Array,
-                    params: EnvParams) -> jax.Array:
+                    params: EnvParams, lead: jax.Array | None = None) -> jax.Array:
     """What the scan filter sees of its escapes, (escape_size,) in [0, 1] (arguments as in `scan_clearance`):
     for zero and each of the full-speed body-frame translations (`escape_twists`; the "evade"
     fallback, which `EnvParams` requires with observe_escape), the share of the safety horizon it
     stays clear (0 unless free after dt), then its clearance beyond robot_radius + safety_margin up
     to ESCAPE_CAP, over ESCAPE_CAP. The same scans, odometry and motion prediction as the filter's
     decision: a network that observes them can tell when the filter would replace its twist and
-    which way is open."""
+    which way is open. `lead` (3,): the pending body twist the escapes start after
+    (`EnvParams.escape_after_pending`; `scan_clearance`)."""
     bodies = jnp.stack([b for b, _ in escape_twists(params)])
-    free, steps, clear = scan_clearance(ranges, prev_ranges, pose, prev_pose, bodies, params)
+    free, steps, clear = scan_clearance(ranges, prev_ranges, pose, prev_pose, bodies, params, lead)
     share = jnp.where(free, steps, 0).astype(jnp.float32) / params.safety_horizon
     room = jnp.clip(clear - (params.robot_radius + params.safety_margin), 0.0, ESCAPE_CAP) / ESCAPE_CAP
     return jnp.concatenate([share, room])

@@ -110,6 +110,11 @@ class EnvParams:
     # observation is filtered one step later, against the next pair). Keeps the scan history. It
     # describes the scan filter whether or not that filter runs (oracle source, or the filter off).
     observe_escape: bool = False
+    # Realistic sensors with observe_escape: the escapes are predicted from where the pending action
+    # (`EnvState.pending`, executed during the next step) takes the robot, and from where the returns
+    # will be then, one step on: the action chosen from this observation starts there, a step later.
+    # Without it they describe escapes starting now, which the latency has already closed to the policy.
+    escape_after_pending: bool = False
     # Path hint (not in the paper; see `planner`): observe, and be rewarded along, the direction of a
     # free path to the goal from a geodesic distance field over a path_grid x path_grid grid of the
     # static map, looking up to path_lookahead cells ahead. Goal-dependent: rules out HER.
@@ -191,6 +196,10 @@ class EnvParams:
         if self.observe_escape and self.safety_fallback != "evade":
             raise ValueError(f"EnvParams.observe_escape=True needs safety_fallback='evade' (got "
                              f"{self.safety_fallback!r}): the observed escapes are the evasive filter's candidates")
+        if self.escape_after_pending and not (self.observe_escape and self.sensors == "realistic"):
+            raise ValueError(f"EnvParams.escape_after_pending=True needs observe_escape=True and sensors='realistic' "
+                             f"(got {self.observe_escape!r}, {self.sensors!r}): it shifts the observed escapes past "
+                             "the pending action of realistic sensors' latency")
         if self.filter_off_share > 0 and not self.safety_filter:
             raise ValueError(f"EnvParams.filter_off_share={self.filter_off_share} needs safety_filter=True: it "
                              "turns the filter off for a share of the copies")

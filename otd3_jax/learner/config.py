@@ -57,6 +57,7 @@ class EnvConfig:
     scan_occluded_segments: bool = True  # scan: segments partly hidden by a nearer return may move too (`env.safety`).
     observe_pending: bool = False  # realistic: the last commanded action (executed next) is observed too.
     observe_escape: bool = False  # the scan filter's view of zero and its escape translations is observed (`env.safety`).
+    escape_after_pending: bool = False  # realistic: those escapes start where the pending action takes the robot.
     # Not in the paper: observe and follow the direction of a free path to the goal (a geodesic field
     # over a path_grid^2 grid of the static map, `otd3_jax.env.planner`). Needs her.strategy=none.
     path_hint: bool = False
