@@ -63,7 +63,8 @@ def rescanned(env, es):
 # ------------------------------------------------------------------ structure: nothing but the sensors
 def test_scan_filter_takes_only_scans_twist_and_odometry():
     args = list(inspect.signature(safety.scan_clearance).parameters)
-    assert args == ["ranges", "prev_ranges", "pose", "prev_pose", "bodies", "params"]
+    # lead: a twist the robot commanded itself (the pending action, `escape_features`).
+    assert args == ["ranges", "prev_ranges", "pose", "prev_pose", "bodies", "params", "lead"]
     assert list(inspect.signature(safety.scan_filter).parameters) == [
         "ranges", "prev_ranges", "pose", "prev_pose", "body", "wheels", "params"]
 
