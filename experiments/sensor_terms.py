@@ -16,21 +16,34 @@ import sys
 from experiments import command_args
 
 
+def parse(argv: list[str]) -> tuple[str, list[str]]:
+    """The term to switch off and the arguments left for `experiments.evaluate` (checked by its `parse`).
+
+    Raises ValueError naming a bad `off=` or a missing env.sensors=realistic, before anything is traced."""
+    from otd3_jax.env import sensors
+    from experiments import evaluate
+
+    offs = [a.split("=", 1)[1] for a in argv if a.startswith("off=")]
+    rest = [a for a in argv if not a.startswith("off=")]
+    if len(offs) != 1 or offs[0] not in sensors.TERMS:
+        raise ValueError(f"off={offs[0] if offs else ''!r}: give exactly one of {tuple(sensors.TERMS)}")
+    if "env.sensors=realistic" not in rest:
+        raise ValueError("switching a realistic term off needs env.sensors=realistic")
+    evaluate.parse(rest)
+    return offs[0], rest
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = command_args(argv, __doc__)
     if argv is None:
         return 0
     from otd3_jax.env import sensors
 
-    offs = [a.split("=", 1)[1] for a in argv if a.startswith("off=")]
-    rest = [a for a in argv if not a.startswith("off=")]
-    if len(offs) != 1 or offs[0] not in sensors.TERMS:
-        print(f"error: off={offs[0] if offs else ''!r}: give exactly one of {tuple(sensors.TERMS)}", file=sys.stderr)
+    try:
+        term, rest = parse(argv)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
-    if "env.sensors=realistic" not in rest:
-        print("error: switching a realistic term off needs env.sensors=realistic", file=sys.stderr)
-        return 2
-    term = offs[0]
     if term == "latency":
         sensors.LATENCY = False
     else:
@@ -40,7 +53,6 @@ def main(argv: list[str] | None = None) -> int:
     from experiments import evaluate
 
     return evaluate.main(rest)
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -269,6 +269,28 @@ def test_evaluate_command_env_options_are_checked_before_compiling(tmp_path):
         parse([f"run_dir={root}", "policy=hint", "gif=true"])
 
 
+def test_sensor_terms_command_checks_its_term_and_the_evaluation():
+    """experiments.sensor_terms: one known term, realistic sensors, and evaluate's own checks (here
+    a bad count), each a ValueError naming the bad value; main answers 2 without touching the sensor levels."""
+    from experiments import sensor_terms
+    from otd3_jax.env import sensors
+
+    root = os.path.join(PRETRAINED, "otd3")
+    ok = [f"run_dir={root}", "scenario=eval-3", "env.sensors=realistic"]
+    assert sensor_terms.parse(["off=latency", *ok]) == ("latency", ok)
+    with pytest.raises(ValueError, match="off='wind'"):
+        sensor_terms.parse(["off=wind", *ok])
+    with pytest.raises(ValueError, match="off=''"):
+        sensor_terms.parse(ok)
+    with pytest.raises(ValueError, match="needs env.sensors=realistic"):
+        sensor_terms.parse(["off=spurious", f"run_dir={root}"])
+    with pytest.raises(ValueError, match="targets=0"):
+        sensor_terms.parse(["off=spurious", *ok, "targets=0"])
+    levels = sensors.NOMINAL.copy()
+    assert sensor_terms.main(["off=wind", *ok]) == 2
+    assert sensors.LATENCY and np.array_equal(sensors.NOMINAL, levels)
+
+
 @pytest.mark.slow  # Default-suite budget (issue 17): an integration run; -m slow runs it.
 def test_evaluate_command_dwa(tmp_path, capsys):
     """policy=dwa runs the DWA baseline under a run's env options (here with the path hint)."""

@@ -15,7 +15,7 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 README = os.path.join(ROOT, "README.md")
-PARSED = ("train", "evaluate", "benchmark", "reproduce", "compare")  # Checked by their `parse`: they train, evaluate or read benchmarks.
+PARSED = ("train", "evaluate", "benchmark", "reproduce", "compare", "sensor_terms")  # Checked by their `parse`: they train, evaluate or read benchmarks.
 RUN = ("export",)  # Seconds: run for real.
 
 
