@@ -30,7 +30,7 @@ import sys
 import time
 from dataclasses import dataclass
 
-from experiments import command_args
+from experiments import check_run_dir, command_args
 
 EVAL_SCENARIOS = ("eval-1", "eval-2", "eval-3")
 POLICIES = ("trained", "hint", "dwa")
@@ -56,10 +56,7 @@ def parse(argv: list[str]) -> EvalConfig:
     env = tuple(a for a in argv if a.startswith("env."))
     cfg = dataclasses.replace(merge_overrides(EvalConfig, [a for a in argv if not a.startswith("env.")],
                                               what="argument"), env=env)
-    if not cfg.run_dir:
-        raise ValueError("run_dir= is required (a run directory or a policy folder such as pretrained/otd3)")
-    if not os.path.exists(cfg.run_dir):
-        raise ValueError(f"run_dir={cfg.run_dir!r} does not exist")
+    check_run_dir(cfg.run_dir)
     if cfg.targets < 1:
         raise ValueError(f"targets={cfg.targets} is invalid: must be >= 1")
     if cfg.copies < 1:
