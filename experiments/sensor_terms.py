@@ -25,8 +25,10 @@ def parse(argv: list[str]) -> tuple[str, list[str]]:
 
     offs = [a.split("=", 1)[1] for a in argv if a.startswith("off=")]
     rest = [a for a in argv if not a.startswith("off=")]
-    if len(offs) != 1 or offs[0] not in sensors.TERMS:
-        raise ValueError(f"off={offs[0] if offs else ''!r}: give exactly one of {tuple(sensors.TERMS)}")
+    if len(offs) != 1:
+        raise ValueError(f"off= given {len(offs)} times ({offs}): give exactly one of {tuple(sensors.TERMS)}")
+    if offs[0] not in sensors.TERMS:
+        raise ValueError(f"off={offs[0]!r}: must be one of {tuple(sensors.TERMS)}")
     if "env.sensors=realistic" not in rest:
         raise ValueError("switching a realistic term off needs env.sensors=realistic")
     evaluate.parse(rest)
@@ -53,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     from experiments import evaluate
 
     return evaluate.main(rest)
+
 
 if __name__ == "__main__":
     sys.exit(main())

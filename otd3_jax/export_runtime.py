@@ -195,12 +195,17 @@ class Policy:
                 raise ValueError("this policy observes a path hint: pass waypoint=(x, y) and path_length=m "
                                  "(docs/deploy.md, 'Path hint')")
             parts.append([*bearing(*waypoint), path_length / sc["position"]])
+        if pending is not None:
+            pending = np.asarray(pending, np.float64).reshape(-1)
+            if pending.shape != (self.action_size,):
+                raise ValueError(f"pending has {pending.size} values: the action commanded at the last step has "
+                                 f"{self.action_size} (the policy's action size)")
         pend = lay.get("pending", [0, 0])
         if pend[1] > pend[0]:
             if pending is None:
                 raise ValueError("this policy observes the pending action: pass pending=the action commanded at "
                                  "the last step (docs/deploy.md)")
-            parts.append(list(np.clip(np.asarray(pending, np.float64).reshape(-1), -1.0, 1.0)))
+            parts.append(list(np.clip(pending, -1.0, 1.0)))
         esc = lay.get("escape", [0, 0])
         if esc[1] > esc[0]:
             now, here = self.clean_scan(ranges), np.array([x, y, heading], np.float64)
@@ -210,7 +215,7 @@ class Policy:
                 if pending is None:
                     raise ValueError("this policy's escapes start after the pending action: pass pending=the "
                                      "action commanded at the last step (docs/deploy.md)")
-                lead = self._execute(np.asarray(pending, np.float64).reshape(-1))[0]
+                lead = self._execute(pending)[0]
             self._seen = (now, here)
             parts.append(list(flt.escape_features(now, before, here, there, lead)))
         gx, gy = (float(v) for v in goal)

@@ -280,8 +280,10 @@ def test_sensor_terms_command_checks_its_term_and_the_evaluation():
     assert sensor_terms.parse(["off=latency", *ok]) == ("latency", ok)
     with pytest.raises(ValueError, match="off='wind'"):
         sensor_terms.parse(["off=wind", *ok])
-    with pytest.raises(ValueError, match="off=''"):
+    with pytest.raises(ValueError, match=r"off= given 0 times"):
         sensor_terms.parse(ok)
+    with pytest.raises(ValueError, match=r"off= given 2 times \(\['latency', 'spurious'\]\)"):
+        sensor_terms.parse(["off=latency", "off=spurious", *ok])
     with pytest.raises(ValueError, match="needs env.sensors=realistic"):
         sensor_terms.parse(["off=spurious", f"run_dir={root}"])
     with pytest.raises(ValueError, match="targets=0"):

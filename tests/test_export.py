@@ -463,6 +463,8 @@ def test_runtime_observes_the_pending_action(tmp_path):
                                    rtol=0, atol=TOL)
         with pytest.raises(ValueError, match="pending action"):
             pol.observation(**kw)
+        with pytest.raises(ValueError, match="pending has 2 values: .* has 3"):
+            pol.observation(**kw, pending=np.zeros(2))
 
 
 @pytest.mark.slow

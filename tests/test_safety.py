@@ -721,3 +721,7 @@ def test_escapes_after_the_pending_action_start_where_it_takes_the_robot():
     after = np.asarray(feats(r, q, at_wall))
     assert now[0] == 1.0 and after[0] == 0.0  # Zero: clear now, inside the margin after the pending step.
     assert np.all(after[9:] <= now[9:]) and after[9 + 5] < now[9 + 5]  # Less room, behind too.
+    with pytest.raises(ValueError, match="got observe_escape=False, sensors='realistic'"):
+        EnvParams(sensors="realistic", escape_after_pending=True)
+    with pytest.raises(ValueError, match="got observe_escape=True, sensors='ideal'"):
+        EnvParams(safety_fallback="evade", observe_escape=True, escape_after_pending=True)

@@ -114,6 +114,8 @@ class EnvParams:
     # (`EnvState.pending`, executed during the next step) takes the robot, and from where the returns
     # will be then, one step on: the action chosen from this observation starts there, a step later.
     # Without it they describe escapes starting now, which the latency has already closed to the policy.
+    # With the latency switched off (`sensors.LATENCY`, experiments.sensor_terms off=latency) nothing is
+    # pending and the escapes start now; the NumPy runtime always shifts (a robot's base has the latency).
     escape_after_pending: bool = False
     # Path hint (not in the paper; see `planner`): observe, and be rewarded along, the direction of a
     # free path to the goal from a geodesic distance field over a path_grid x path_grid grid of the
@@ -198,8 +200,8 @@ class EnvParams:
                              f"{self.safety_fallback!r}): the observed escapes are the evasive filter's candidates")
         if self.escape_after_pending and not (self.observe_escape and self.sensors == "realistic"):
             raise ValueError(f"EnvParams.escape_after_pending=True needs observe_escape=True and sensors='realistic' "
-                             f"(got {self.observe_escape!r}, {self.sensors!r}): it shifts the observed escapes past "
-                             "the pending action of realistic sensors' latency")
+                             f"(got observe_escape={self.observe_escape!r}, sensors={self.sensors!r}): it shifts the "
+                             "observed escapes past the pending action of realistic sensors' latency")
         if self.filter_off_share > 0 and not self.safety_filter:
             raise ValueError(f"EnvParams.filter_off_share={self.filter_off_share} needs safety_filter=True: it "
                              "turns the filter off for a share of the copies")
