@@ -710,7 +710,8 @@ def test_escapes_after_the_pending_action_start_where_it_takes_the_robot():
     predicted to then. With a zero pending twist among standing returns nothing changes (the same
     features bit for bit); with a pending twist at a wall 0.35 m ahead, standing still afterwards is no
     longer clear (the robot is then 0.225 m from it, inside the 0.25 m margin), and the room left
-    everywhere shrinks (the NumPy runtime's agreement: tests/test_export.py)."""
+    everywhere shrinks (the NumPy runtime's agreement: tests/test_export.py). Refused, naming both fields,
+    without observe_escape or without realistic sensors."""
     p = make("eval-2", safety_filter=True, safety_source="scan", safety_fallback="evade", observe_escape=True).params
     q = jnp.array([0.35, 3.0, np.pi])  # Heading -x, the wall x = 0 0.35 m ahead.
     r = lidar.scan(bare_scene(p), q[:2], q[2], p.num_beams, p.max_range)
