@@ -123,6 +123,29 @@ def evaluation_overrides(trained_cfg, env_overrides: tuple[str, ...] = ()) -> tu
     return base + tuple(env_overrides)
 
 
+# Env options that change what the network observes or commands: an evaluation may not change them.
+OBSERVATION_KEYS = frozenset({"num_beams", "obs_bins", "lidar_history", "action_mode", "path_hint", "path_grid",
+                              "observe_pending", "observe_escape", "escape_after_pending"})
+
+
+def evaluation_config(trained_cfg, env_overrides: tuple[str, ...] = (), scripted: bool = False):
+    """The TrainConfig a trained policy is evaluated under: its own, with `evaluation_overrides` applied.
+
+    Raises ValueError, before anything loads or compiles, for a bad option or value, or (unless a
+    scripted policy runs in the network's place) an option of OBSERVATION_KEYS changed."""
+    from otd3_jax.learner.config import env_kwargs, merge_overrides, validate
+
+    env_overrides = evaluation_overrides(trained_cfg, env_overrides)
+    if not env_overrides:
+        return trained_cfg
+    cfg = validate(merge_overrides(trained_cfg, list(env_overrides), what="env option"))
+    before = env_kwargs(trained_cfg)
+    refused = {k for k, v in env_kwargs(cfg).items() if before[k] != v} & OBSERVATION_KEYS
+    if not scripted and refused:
+        raise ValueError(f"{sorted(refused)}: these change the observation or action the policy was trained on")
+    return cfg
+
+
 def _evaluate(path: str, scenarios: list[str], targets: int, copies: int, seeds: tuple[int, ...], log,
               env_overrides: tuple[str, ...], scripted: bool | str, list_targets: int, progress: bool) -> dict:
     """Run the protocol for the policy at `path` on each scenario.
@@ -149,21 +172,12 @@ def _evaluate(path: str, scenarios: list[str], targets: int, copies: int, seeds:
     import otd3_jax.env
     from otd3_jax.env.scenarios import LAYOUT_LISTS
     from otd3_jax.evaluate import Attempts, check_scripted, make_protocol, scripted_policy
-    from otd3_jax.learner.config import env_kwargs, merge_overrides, validate
+    from otd3_jax.learner.config import env_kwargs
     from otd3_jax.learner.run import enable_compilation_cache, load_policy, policy_config
 
     enable_compilation_cache()
     scripted = "hint" if scripted is True else (scripted or "")
-    cfg = trained_cfg = policy_config(path)
-    env_overrides = evaluation_overrides(trained_cfg, env_overrides)
-    if env_overrides:  # Checked before anything loads or compiles.
-        cfg = validate(merge_overrides(cfg, list(env_overrides), what="env option"))
-        before = env_kwargs(trained_cfg)
-        changed = {k for k, v in env_kwargs(cfg).items() if before[k] != v}
-        refused = changed & {"num_beams", "obs_bins", "lidar_history", "action_mode", "path_hint", "path_grid",
-                             "observe_pending", "observe_escape", "escape_after_pending"}
-        if not scripted and refused:
-            raise ValueError(f"{sorted(refused)}: these change the observation or action the policy was trained on")
+    cfg = evaluation_config(policy_config(path), env_overrides, scripted=bool(scripted))
     if scripted:  # Before make: building the env already runs (and compiles) array code.
         check_scripted(scripted, cfg.env.path_hint, cfg.env.action_mode)
     fixed = [n for n in scenarios if n not in LAYOUT_LISTS]

@@ -11,7 +11,11 @@ collisions and time-outs by (start room, goal room), rooms split at its walls x 
 Every time-out is also checked for a stall: a robot that moved less than `stall_extent` m (the
 diagonal of the box around its positions) over its last `stall_window` actions stood still; the
 lidar clearance (nearest range minus the robot radius) at the time-out is printed for stalls.
-`policy_seed` picks the trained seed of a multi-seed run.
+`policy_seed` picks the trained seed of a multi-seed run. `env.<option>=<value>` arguments change the
+env options the policy trained with, as for `python -m experiments.evaluate` (the same checks), e.g. the
+network alone under realistic sensors:
+
+    python -m experiments.failures run_dir=pretrained/otd3-field-escape scenario=eval-3 env.safety_filter=false
 """
 
 from __future__ import annotations
@@ -49,19 +53,22 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     from otd3_jax.learner.config import merge_overrides
 
+    env_args = tuple(a for a in argv if a.startswith("env."))
     try:
-        cfg = merge_overrides(FailConfig, argv, what="argument")
+        cfg = merge_overrides(FailConfig, [a for a in argv if not a.startswith("env.")], what="argument")
         from otd3_jax.splits import refuse_test
 
         refuse_test(scenarios=[("scenario", cfg.scenario)], seeds=[("seed", cfg.seed)])  # D11, before anything loads.
         if cfg.copies < 1 or cfg.steps < 1 or cfg.stall_window < 1:
             raise ValueError(f"copies={cfg.copies}, steps={cfg.steps} and stall_window={cfg.stall_window} "
                              "must all be >= 1")
-        from otd3_jax.learner.run import load_policy
+        from experiments.evaluate import evaluation_config
+        from otd3_jax.learner.run import load_policy, policy_config
 
-        params, tcfg, policy = load_policy(cfg.run_dir)
+        tcfg = evaluation_config(policy_config(cfg.run_dir), env_args)  # Before the policy loads.
         if not 0 <= cfg.policy_seed < tcfg.num_seeds:
             raise ValueError(f"policy_seed={cfg.policy_seed} is invalid: must be in [0, {tcfg.num_seeds - 1}]")
+        params, _, policy = load_policy(cfg.run_dir)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

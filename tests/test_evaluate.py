@@ -332,6 +332,11 @@ def test_failures_extent_and_stall_report(capsys):
     assert failures.main([f"run_dir={run}", "scenario=eval-1", "copies=2", "steps=3"]) == 0
     out = capsys.readouterr().out
     assert "time-outs 0: stalled" in out and "start room -> goal room" in out
+    # env options as experiments.evaluate takes them: checked before anything loads, then applied.
+    assert failures.main([f"run_dir={run}", "scenario=eval-1", "env.obs_bins=0"]) == 2
+    assert "['obs_bins']" in capsys.readouterr().err
+    assert failures.main([f"run_dir={run}", "scenario=eval-3", "copies=2", "steps=3", "env.safety_filter=false"]) == 0
+    assert "eval-3: 2 copies x 3 actions" in capsys.readouterr().out
 
 
 def test_attempt_rates_pool_attempts_and_count_cut_ones_as_timeouts():
