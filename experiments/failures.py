@@ -76,11 +76,11 @@ def main(argv: list[str] | None = None) -> int:
     import jax.numpy as jnp
 
     import otd3_jax.env
-    from otd3_jax.learner.config import deployed, env_kwargs
+    from otd3_jax.learner.config import env_kwargs
 
     if tcfg.num_seeds > 1:
         params = jax.tree.map(lambda x: x[cfg.policy_seed], params)
-    env = otd3_jax.env.make(cfg.scenario, **env_kwargs(deployed(tcfg)))
+    env = otd3_jax.env.make(cfg.scenario, **env_kwargs(tcfg))
     vmax = env.params.v_max
 
     @jax.jit
