@@ -245,3 +245,73 @@ def test_skip_unsafe_stores_whether_the_filter_keeps_each_label():
     keep = np.asarray(v["action"])[written][:, 2 * A]
     assert set(np.unique(keep)) <= {0.0, 1.0}
     assert 0 < keep.sum() < keep.size  # Labels kept, and some the filter would override.
+
+
+def test_escape_labels_replace_the_label_where_the_filter_escaped():
+    """learner.imitate_escapes (`train.escape_labels`): a row whose step the filter overrode with a moving
+    twist, without a collision, gets the executed twist's action as its label (kept); a stop, a collision
+    and a row the filter let through keep theirs."""
+    from types import SimpleNamespace
+
+    from otd3_jax.env import kinematics, safety
+    from otd3_jax.env.types import EnvParams
+    from otd3_jax.learner.train import escape_labels
+
+    p = EnvParams(safety_fallback="evade")
+    env = SimpleNamespace(action_size=3, params=p)
+    body, wheels = safety.escape_twists(p)[3]  # A full-speed translation.
+    n = 5
+    w = jnp.stack([wheels, jnp.zeros(3), wheels, wheels, wheels])  # Row 1: the stop.
+    over = jnp.array([1.0, 1.0, 1.0, 0.0, 1.0])
+    ped = jnp.array([0.0, 0.0, 1.0, 0.0, 0.0])  # Row 2 collided (its wheels would be a respawn's).
+    nxt = SimpleNamespace(pipeline_state=SimpleNamespace(wheel_speeds=w), info={"overridden": over},
+                          metrics={"static_collisions": jnp.zeros(n), "ped_collisions": ped})
+    stored = jnp.concatenate([jnp.full((n, 3), 0.3), jnp.full((n, 3), -0.7), jnp.zeros((n, 1))], -1)
+    out = np.asarray(escape_labels(env, stored, nxt, keep=True))
+    want = np.asarray(kinematics.body_twist_to_action(body, p))
+    np.testing.assert_allclose(out[0, 3:6], want, atol=1e-6)
+    np.testing.assert_allclose(out[4, 3:6], want, atol=1e-6)
+    assert np.abs(want[:2]).max() > 0.5 and abs(want[2]) < 1e-6  # A translation, no turn.
+    np.testing.assert_array_equal(out[[1, 2, 3]], np.asarray(stored)[[1, 2, 3]])
+    np.testing.assert_array_equal(out[:, 6], [1, 0, 0, 0, 1])
+    np.testing.assert_array_equal(out[:, :3], np.asarray(stored)[:, :3])  # The action itself is untouched.
+    no_keep = np.asarray(escape_labels(env, stored[:, :6], nxt, keep=False))
+    np.testing.assert_array_equal(no_keep, out[:, :6])
+    for bad, word in [(["learner.imitate_escapes=true"], "demo='none'")]:
+        with pytest.raises(ValueError, match=word):
+            parse_overrides(bad)
+    from otd3_jax.learner import train as T
+    from tests.test_learner_train import tiny
+    with pytest.raises(ValueError, match="imitate_escapes=True needs env.safety_filter=true"):
+        T.make_trainer(tiny(*COLLECT, "learner.imitate_escapes=true", "env.safety_filter=false"))
+    with pytest.raises(ValueError, match="safety_fallback='evade'"):
+        T.make_trainer(tiny(*COLLECT, "learner.imitate_escapes=true", "env.safety_filter=true",
+                            "env.safety_fallback=stop"))
+
+
+@pytest.mark.slow  # Two training programs of their own (scan filter, collected labels).
+def test_imitate_escapes_changes_only_the_labels_of_escaped_rows():
+    """learner.imitate_escapes in the loop: filled from the same key, the buffer equals the one without
+    the option except the labels of rows the filter overrode with an escape, which are full-speed
+    translations (the filter's candidates) and there are some, among pedestrians."""
+    from otd3_jax.learner import train as T
+    from tests.test_learner_train import _filled, tiny
+
+    base = (*COLLECT, "learning_starts=100000", "env.safety_filter=true", "env.safety_fallback=evade",
+            "env.safety_source=scan", "scenario=train-crowded")
+    bufs = [B.view(_filled(T.make_trainer(tiny(*base, *extra)), 3).buffer)
+            for extra in ((), ("learner.imitate_escapes=true",))]
+    A = 3
+    written = np.asarray(bufs[0]["episode"]) >= 0
+    for k in bufs[0]:
+        if k != "action":
+            np.testing.assert_array_equal(np.asarray(bufs[0][k]), np.asarray(bufs[1][k]), err_msg=k)
+    a0, a1 = (np.asarray(b["action"])[written] for b in bufs)
+    np.testing.assert_array_equal(a0[:, :A], a1[:, :A])
+    changed = np.any(a0[:, A:] != a1[:, A:], -1)
+    assert changed.sum() > 0
+    assert np.asarray(bufs[0]["overridden"])[written][changed].all()
+    label = a1[changed, A:2 * A]
+    np.testing.assert_allclose(label[:, 2], 0.0, atol=1e-6)  # Translations: no turn.
+    speed = np.linalg.norm(label[:, :2], axis=-1)
+    assert np.ptp(speed) < 0.2 and speed.min() > 0.5  # Full-speed escapes (saturation scales the diagonals).

@@ -30,6 +30,7 @@ from flax import struct
 
 import otd3_jax.env
 from otd3_jax import evaluate as protocol
+from otd3_jax.env import kinematics
 from otd3_jax.learner import buffer, dqn, td3
 from otd3_jax.learner.config import TrainConfig, deployed, env_kwargs, eval_scenario_of, scenario_names, validate
 from otd3_jax.learner.dqn import epsilon  # noqa: F401  (public here too: train.epsilon)
@@ -120,10 +121,13 @@ def make_trainer(cfg: TrainConfig, mesh=None, env=None, eval_env=None) -> Traine
     the config's scenarios); the curriculum and hindsight relabelling need ours.
     """
     cfg = validate(cfg)
-    for name in ("demo_shield", "demo_skip_unsafe"):
+    for name in ("demo_shield", "demo_skip_unsafe", "imitate_escapes"):
         if getattr(cfg.learner, name) and not cfg.env.safety_filter:
             raise ValueError(f"learner.{name}=True needs env.safety_filter=true to train (the labels pass "
                              "through the env's filter; got env.safety_filter=False)")
+    if cfg.learner.imitate_escapes and cfg.env.safety_fallback != "evade":
+        raise ValueError("learner.imitate_escapes=True needs env.safety_fallback='evade' to train (the stop "
+                         f"fallback has no escapes; got env.safety_fallback={cfg.env.safety_fallback!r})")
     ndev = 1 if mesh is None else mesh.devices.size
     if cfg.num_envs % ndev or cfg.learner.batch_size % ndev:
         raise ValueError(f"num_envs={cfg.num_envs} and learner.batch_size={cfg.learner.batch_size} must be "
@@ -267,6 +271,23 @@ def her_fields(env, fns: GoalFns | None, obs: jax.Array, nxt, next_obs: jax.Arra
     return final, start, succeeded, collided
 
 
+def escape_labels(env, stored: jax.Array, nxt, keep: bool) -> jax.Array:
+    """`stored` (n, store_dim) [action | label (| keep)] with the label of each copy whose step the filter
+    overrode with a moving twist (an escape, not the stop) and that did not collide replaced by the
+    action of the twist executed, and kept (`learner.imitate_escapes`). The executed twist is read back
+    from the wheel speeds the step applied (`EnvState.wheel_speeds`; a collision respawns them, so
+    those rows keep their label)."""
+    a = env.action_size
+    wheels = nxt.pipeline_state.wheel_speeds  # (n, 3)
+    executed = kinematics.body_twist_to_action(kinematics.forward_kinematics(wheels, env.params), env.params)
+    collided = (nxt.metrics["static_collisions"] + nxt.metrics["ped_collisions"]) > 0.5
+    escape = (nxt.info["overridden"] > 0.5) & ~collided & (jnp.max(jnp.abs(wheels), -1) > 1e-6)
+    stored = stored.at[:, a:2 * a].set(jnp.where(escape[:, None], executed, stored[:, a:2 * a]))
+    if keep:
+        stored = stored.at[:, 2 * a].set(jnp.where(escape, 1.0, stored[:, 2 * a]))
+    return stored
+
+
 def step_metrics(nxt, first_stage: jax.Array) -> dict:
     """One vectorised step's sums over the copies (`summarize` turns a chunk's sums into rates)."""
     n = nxt.reward.shape[0]
@@ -310,6 +331,8 @@ def make_chunk(cfg: TrainConfig, env, agent: Agent, stages: tuple, fns: GoalFns 
             else:  # The label kept only where the filter would keep it.
                 stored = stored.at[:, 2 * a].set(1.0 - over.astype(stored.dtype))
         nxt = otd3_jax.env.step_batch(env)(ts.env_state, action)
+        if cfg.learner.imitate_escapes:
+            stored = escape_labels(env, stored, nxt, cfg.learner.demo_skip_unsafe)
         next_obs = nxt.info.get("last_obs", nxt.obs)
         trunc = nxt.info.get("truncation", jnp.zeros_like(nxt.done))
         done = nxt.done > 0.5
