@@ -260,24 +260,29 @@ def test_escape_labels_replace_the_label_where_the_filter_escaped():
     p = EnvParams(safety_fallback="evade")
     env = SimpleNamespace(action_size=3, params=p)
     body, wheels = safety.escape_twists(p)[3]  # A full-speed translation.
-    n = 5
-    w = jnp.stack([wheels, jnp.zeros(3), wheels, wheels, wheels])  # Row 1: the stop.
-    over = jnp.array([1.0, 1.0, 1.0, 0.0, 1.0])
-    ped = jnp.array([0.0, 0.0, 1.0, 0.0, 0.0])  # Row 2 collided (its wheels would be a respawn's).
+    n = 6
+    body4, wheels4 = safety.escape_twists(p)[6]
+    w = jnp.stack([wheels, jnp.zeros(3), wheels, wheels, wheels4, wheels])  # Row 1: the stop.
+    over = jnp.array([1.0, 1.0, 1.0, 0.0, 1.0, 1.0])
+    # Rows 2 and 5 collided (their wheels would be a respawn's), with a pedestrian and with geometry.
+    ped, static = jnp.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), jnp.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
     nxt = SimpleNamespace(pipeline_state=SimpleNamespace(wheel_speeds=w), info={"overridden": over},
-                          metrics={"static_collisions": jnp.zeros(n), "ped_collisions": ped})
+                          metrics={"static_collisions": static, "ped_collisions": ped})
     stored = jnp.concatenate([jnp.full((n, 3), 0.3), jnp.full((n, 3), -0.7), jnp.zeros((n, 1))], -1)
     out = np.asarray(escape_labels(env, stored, nxt, keep=True))
     want = np.asarray(kinematics.body_twist_to_action(body, p))
     np.testing.assert_allclose(out[0, 3:6], want, atol=1e-6)
-    np.testing.assert_allclose(out[4, 3:6], want, atol=1e-6)
+    np.testing.assert_allclose(out[4, 3:6], np.asarray(kinematics.body_twist_to_action(body4, p)), atol=1e-6)
     assert np.abs(want[:2]).max() > 0.5 and abs(want[2]) < 1e-6  # A translation, no turn.
-    np.testing.assert_array_equal(out[[1, 2, 3]], np.asarray(stored)[[1, 2, 3]])
-    np.testing.assert_array_equal(out[:, 6], [1, 0, 0, 0, 1])
+    assert np.abs(out[4, 3:5] - want[:2]).max() > 0.5  # Another direction: each row its own escape.
+    np.testing.assert_array_equal(out[[1, 2, 3, 5]], np.asarray(stored)[[1, 2, 3, 5]])
+    np.testing.assert_array_equal(out[:, 6], [1, 0, 0, 0, 1, 0])
     np.testing.assert_array_equal(out[:, :3], np.asarray(stored)[:, :3])  # The action itself is untouched.
     no_keep = np.asarray(escape_labels(env, stored[:, :6], nxt, keep=False))
     np.testing.assert_array_equal(no_keep, out[:, :6])
-    for bad, word in [(["learner.imitate_escapes=true"], "demo='none'")]:
+    for bad, word in [(["learner.imitate_escapes=true"], "demo='none'"),
+                      ([*COLLECT, "learner.demo_label=update", "learner.imitate_escapes=true"], "demo_label='update'"),
+                      ([*COLLECT, "learner.demo_weight=0", "learner.imitate_escapes=true"], "demo_weight=0")]:
         with pytest.raises(ValueError, match=word):
             parse_overrides(bad)
     from otd3_jax.learner import train as T

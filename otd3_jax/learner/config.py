@@ -144,7 +144,8 @@ class LearnerConfig:
     # moving candidates (an escape translation, not a stop) and the step did not end in a collision,
     # the row's label is the action of the twist the filter executed, and it is kept, so the actor is
     # pulled towards the evasion the filter did where the critic (override_reward) pushes it off its
-    # own ask. Needs demo_label=collect, env.safety_filter=true and env.safety_fallback=evade.
+    # own ask. Needs learner.demo set with demo_weight > 0, demo_label=collect, env.safety_filter=true and
+    # env.safety_fallback=evade.
     imitate_escapes: bool = False
     # Not in the paper: CAPS's temporal smoothness term in the actor loss (`losses.temporal_smoothness`),
     # weight on mean ||mu(s) - mu(s')||^2 (0 = off). A TD3 algo.
@@ -401,9 +402,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
                                                                 and not L.demo_shield),
            f"false unless learner.demo is set, learner.demo_label='collect' and learner.demo_shield=false (got "
            f"demo={L.demo!r}, demo_label={L.demo_label!r}, demo_shield={L.demo_shield})", L.demo_skip_unsafe)
-    _check("learner.imitate_escapes", not L.imitate_escapes or (L.demo != "none" and L.demo_label == "collect"),
-           f"false unless learner.demo is set and learner.demo_label='collect' (got demo={L.demo!r}, "
-           f"demo_label={L.demo_label!r})", L.imitate_escapes)
+    _check("learner.imitate_escapes", not L.imitate_escapes or (L.demo != "none" and L.demo_label == "collect"
+                                                                and L.demo_weight > 0),
+           f"false unless learner.demo is set, learner.demo_label='collect' and learner.demo_weight > 0 (got "
+           f"demo={L.demo!r}, demo_label={L.demo_label!r}, demo_weight={L.demo_weight})", L.imitate_escapes)
     _check("learner.prior_mix", 0.0 < L.prior_mix < 1.0, "in (0, 1)", L.prior_mix)
     _check("curriculum.first_fraction", 0.0 <= cfg.curriculum.first_fraction <= 1.0, "in [0, 1]",
            cfg.curriculum.first_fraction)
