@@ -26,6 +26,11 @@ def main_of(body, argv: list[str] | None, doc: str | None) -> int:
         return 2
 
 
+def split_env_args(argv: list[str]) -> tuple[tuple[str, ...], list[str]]:
+    """(the `env.<option>=<value>` arguments, the command's own arguments), each in their given order."""
+    return tuple(a for a in argv if a.startswith("env.")), [a for a in argv if not a.startswith("env.")]
+
+
 def check_run_dir(run_dir: str) -> None:
     """ValueError unless `run_dir` is given and exists (a run directory or a policy folder)."""
     import os

@@ -30,7 +30,7 @@ import sys
 import time
 from dataclasses import dataclass
 
-from experiments import check_run_dir, command_args
+from experiments import check_run_dir, command_args, split_env_args
 
 EVAL_SCENARIOS = ("eval-1", "eval-2", "eval-3")
 POLICIES = ("trained", "hint", "dwa")
@@ -53,9 +53,8 @@ def parse(argv: list[str]) -> EvalConfig:
     """EvalConfig from `key=value` overrides; ValueError names a bad key or value."""
     from otd3_jax.learner.config import merge_overrides
 
-    env = tuple(a for a in argv if a.startswith("env."))
-    cfg = dataclasses.replace(merge_overrides(EvalConfig, [a for a in argv if not a.startswith("env.")],
-                                              what="argument"), env=env)
+    env, own = split_env_args(argv)
+    cfg = dataclasses.replace(merge_overrides(EvalConfig, own, what="argument"), env=env)
     check_run_dir(cfg.run_dir)
     if cfg.targets < 1:
         raise ValueError(f"targets={cfg.targets} is invalid: must be >= 1")

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from experiments import command_args
+from experiments import command_args, split_env_args
 
 ROOM_WALLS = (2.7, 5.3)  # eval-1's interior walls (otd3_jax.env.scenarios.PRESETS["eval-1"]).
 
@@ -53,9 +53,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     from otd3_jax.learner.config import merge_overrides
 
-    env_args = tuple(a for a in argv if a.startswith("env."))
+    env_args, own = split_env_args(argv)
     try:
-        cfg = merge_overrides(FailConfig, [a for a in argv if not a.startswith("env.")], what="argument")
+        cfg = merge_overrides(FailConfig, own, what="argument")
         from otd3_jax.splits import refuse_test
 
         refuse_test(scenarios=[("scenario", cfg.scenario)], seeds=[("seed", cfg.seed)])  # D11, before anything loads.

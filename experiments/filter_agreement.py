@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from experiments import check_run_dir, main_of
+from experiments import check_run_dir, main_of, split_env_args
 
 
 @dataclass
@@ -51,8 +51,8 @@ def parse(argv: list[str]) -> AgreementConfig:
     from otd3_jax.learner.run import policy_config
     from otd3_jax.splits import refuse_test
 
-    env_args = tuple(a for a in argv if a.startswith("env."))
-    cfg = merge_overrides(AgreementConfig, [a for a in argv if not a.startswith("env.")], what="argument")
+    env_args, own = split_env_args(argv)
+    cfg = merge_overrides(AgreementConfig, own, what="argument")
     check_run_dir(cfg.run_dir)
     if env_args:
         validate(merge_overrides(policy_config(cfg.run_dir), list(env_args), what="env option"))

@@ -256,6 +256,11 @@ def switch_due(cfg: TrainConfig, ts: TrainState, episodes: jax.Array) -> jax.Arr
     return (ts.stage == 0) & (ts.env_steps + cfg.num_envs >= first_stage_steps(cfg))
 
 
+def step_collided(nxt) -> jax.Array:
+    """(N,) bool: the copy's episode ended in a collision (static or pedestrian) at this step."""
+    return (nxt.metrics["static_collisions"] + nxt.metrics["ped_collisions"]) > 0.5
+
+
 def her_fields(env, fns: GoalFns | None, obs: jax.Array, nxt, next_obs: jax.Array, reset_obs: jax.Array):
     """(final (N, 2), start (N, 2), succeeded (N,), collided (N,)) of a step for the buffer's episode
     records: the final position before the collision when the episode ended in one (D7); zeros
@@ -264,7 +269,7 @@ def her_fields(env, fns: GoalFns | None, obs: jax.Array, nxt, next_obs: jax.Arra
         n = obs.shape[0]
         zeros, false = jnp.zeros((n, 2)), jnp.zeros((n,), bool)
         return zeros, zeros, false, false
-    collided = (nxt.metrics["static_collisions"] + nxt.metrics["ped_collisions"]) > 0.5
+    collided = step_collided(nxt)
     final = jnp.where(collided[:, None], env.achieved_goal(obs), env.achieved_goal(next_obs))
     succeeded = nxt.metrics["goals"] > 0.5
     start = env.achieved_goal(reset_obs)
@@ -280,8 +285,7 @@ def escape_labels(env, stored: jax.Array, nxt, keep: bool) -> jax.Array:
     a = env.action_size
     wheels = nxt.pipeline_state.wheel_speeds  # (n, 3)
     executed = kinematics.body_twist_to_action(kinematics.forward_kinematics(wheels, env.params), env.params)
-    collided = (nxt.metrics["static_collisions"] + nxt.metrics["ped_collisions"]) > 0.5
-    escape = (nxt.info["overridden"] > 0.5) & ~collided & (jnp.max(jnp.abs(wheels), -1) > 1e-6)
+    escape = (nxt.info["overridden"] > 0.5) & ~step_collided(nxt) & (jnp.max(jnp.abs(wheels), -1) > 1e-6)
     stored = stored.at[:, a:2 * a].set(jnp.where(escape[:, None], executed, stored[:, a:2 * a]))
     if keep:
         stored = stored.at[:, 2 * a].set(jnp.where(escape, 1.0, stored[:, 2 * a]))
