@@ -280,9 +280,21 @@ def test_escape_labels_replace_the_label_where_the_filter_escaped():
     np.testing.assert_array_equal(out[:, :3], np.asarray(stored)[:, :3])  # The action itself is untouched.
     no_keep = np.asarray(escape_labels(env, stored[:, :6], nxt, keep=False))
     np.testing.assert_array_equal(no_keep, out[:, :6])
+    # learner.escape_walker_range: row 0's escape had a pedestrian 1.0 m away, row 4's only one 2.0 m away
+    # and a masked-out one at 0.5 m; with a range of 1.5 m only row 0 imitates.
+    pos = jnp.zeros((n, 2, 2)).at[:, 0, 0].set(2.0).at[0, 0, 0].set(1.0).at[:, 1, 1].set(0.5)
+    mask = jnp.zeros((n, 2), bool).at[:, 0].set(True)
+    es = SimpleNamespace(pose=jnp.zeros((n, 3)), peds=SimpleNamespace(pos=pos, mask=mask))
+    near = np.asarray(escape_labels(env, stored, nxt, keep=True, es=es, walker_range=1.5))
+    np.testing.assert_array_equal(near[0], out[0])
+    np.testing.assert_array_equal(near[1:], np.asarray(stored)[1:])
+    np.testing.assert_array_equal(np.asarray(escape_labels(env, stored, nxt, True, es, 2.5)), out)
     for bad, word in [(["learner.imitate_escapes=true"], "demo='none'"),
                       ([*COLLECT, "learner.demo_label=update", "learner.imitate_escapes=true"], "demo_label='update'"),
-                      ([*COLLECT, "learner.demo_weight=0", "learner.imitate_escapes=true"], "demo_weight=0")]:
+                      ([*COLLECT, "learner.demo_weight=0", "learner.imitate_escapes=true"], "demo_weight=0"),
+                      ([*COLLECT, "learner.escape_walker_range=1.5"], "escape_walker_range=1.5"),
+                      ([*COLLECT, "learner.imitate_escapes=true", "learner.escape_walker_range=-1"],
+                       "escape_walker_range=-1")]:
         with pytest.raises(ValueError, match=word):
             parse_overrides(bad)
     from otd3_jax.learner import train as T

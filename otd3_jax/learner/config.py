@@ -147,6 +147,10 @@ class LearnerConfig:
     # own ask. Needs learner.demo set with demo_weight > 0, demo_label=collect, env.safety_filter=true and
     # env.safety_fallback=evade.
     imitate_escapes: bool = False
+    # With imitate_escapes: only escapes taken with a pedestrian's centre within this distance (m) of the
+    # robot's at the step's start (0 = every escape). Reads the simulator's pedestrians: a privileged rule
+    # for training labels only, like demo_filter_source=oracle; the network and the filter read the sensors.
+    escape_walker_range: float = 0.0
     # Not in the paper: CAPS's temporal smoothness term in the actor loss (`losses.temporal_smoothness`),
     # weight on mean ||mu(s) - mu(s')||^2 (0 = off). A TD3 algo.
     smooth_weight: float = 0.0
@@ -406,6 +410,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
                                                                 and L.demo_weight > 0),
            f"false unless learner.demo is set, learner.demo_label='collect' and learner.demo_weight > 0 (got "
            f"demo={L.demo!r}, demo_label={L.demo_label!r}, demo_weight={L.demo_weight})", L.imitate_escapes)
+    _check("learner.escape_walker_range", L.escape_walker_range >= 0, ">= 0", L.escape_walker_range)
+    _check("learner.escape_walker_range", L.escape_walker_range == 0 or L.imitate_escapes,
+           "0 unless learner.imitate_escapes is true (nothing else reads it)", L.escape_walker_range)
     _check("learner.prior_mix", 0.0 < L.prior_mix < 1.0, "in (0, 1)", L.prior_mix)
     _check("curriculum.first_fraction", 0.0 <= cfg.curriculum.first_fraction <= 1.0, "in [0, 1]",
            cfg.curriculum.first_fraction)

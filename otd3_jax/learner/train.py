@@ -276,16 +276,21 @@ def her_fields(env, fns: GoalFns | None, obs: jax.Array, nxt, next_obs: jax.Arra
     return final, start, succeeded, collided
 
 
-def escape_labels(env, stored: jax.Array, nxt, keep: bool) -> jax.Array:
+def escape_labels(env, stored: jax.Array, nxt, keep: bool, es=None, walker_range: float = 0.0) -> jax.Array:
     """`stored` (n, store_dim) [action | label (| keep)] with the label of each copy whose step the filter
     overrode with a moving twist (an escape, not the stop) and that did not collide replaced by the
     action of the twist executed, and kept (`learner.imitate_escapes`). The executed twist is read back
     from the wheel speeds the step applied (`EnvState.wheel_speeds`; a collision respawns them, so
-    those rows keep their label)."""
+    those rows keep their label). With `walker_range` > 0 only the copies whose state before the step,
+    `es` (batched EnvState), has a pedestrian's centre within walker_range of the robot's
+    (`learner.escape_walker_range`: escapes from walkers, not from geometry alone)."""
     a = env.action_size
     wheels = nxt.pipeline_state.wheel_speeds  # (n, 3)
     executed = kinematics.body_twist_to_action(kinematics.forward_kinematics(wheels, env.params), env.params)
     escape = (nxt.info["overridden"] > 0.5) & ~step_collided(nxt) & (jnp.max(jnp.abs(wheels), -1) > 1e-6)
+    if walker_range > 0:
+        d = jnp.linalg.norm(es.peds.pos - es.pose[:, None, :2], axis=-1)  # (n, P)
+        escape = escape & jnp.any(es.peds.mask & (d < walker_range), -1)
     stored = stored.at[:, a:2 * a].set(jnp.where(escape[:, None], executed, stored[:, a:2 * a]))
     if keep:
         stored = stored.at[:, 2 * a].set(jnp.where(escape, 1.0, stored[:, 2 * a]))
@@ -336,7 +341,8 @@ def make_chunk(cfg: TrainConfig, env, agent: Agent, stages: tuple, fns: GoalFns 
                 stored = stored.at[:, 2 * a].set(1.0 - over.astype(stored.dtype))
         nxt = otd3_jax.env.step_batch(env)(ts.env_state, action)
         if cfg.learner.imitate_escapes:
-            stored = escape_labels(env, stored, nxt, cfg.learner.demo_skip_unsafe)
+            stored = escape_labels(env, stored, nxt, cfg.learner.demo_skip_unsafe, ts.env_state.pipeline_state,
+                                   cfg.learner.escape_walker_range)
         next_obs = nxt.info.get("last_obs", nxt.obs)
         trunc = nxt.info.get("truncation", jnp.zeros_like(nxt.done))
         done = nxt.done > 0.5
