@@ -45,13 +45,14 @@ def test_load_policy_rejects_a_folder_without_one(tmp_path):
 
 
 def test_pretrained_otd3_plus_is_its_preset():
-    """pretrained/otd3-plus, otd3-field, otd3-field-skip and otd3-field-escape were trained by `preset=<name> num_seeds=3`
-    (otd3-field-skip as `preset=otd3-field learner.demo_skip_unsafe=true`, the same keys): each saved config
+    """pretrained/otd3-plus, otd3-field, otd3-field-skip, otd3-field-escape and otd3-field-imitate were trained by `preset=<name> num_seeds=3`
+    (otd3-field-skip as `preset=otd3-field learner.demo_skip_unsafe=true`, otd3-field-imitate as `preset=otd3-field-escape
+    learner.imitate_escapes=true learner.escape_walker_range=1.5`: the same keys): each saved config
     is the preset's in every key but where the run lived and its logging."""
     from otd3_jax.learner.config import parse_overrides
     from otd3_jax.learner.run import config_changes, policy_config
 
-    for name in ("otd3-plus", "otd3-field", "otd3-field-skip", "otd3-field-escape"):
+    for name in ("otd3-plus", "otd3-field", "otd3-field-skip", "otd3-field-escape", "otd3-field-imitate"):
         saved = policy_config(os.path.join(ROOT, name))
         preset = parse_overrides([f"preset={name}", "num_seeds=3"])
         changes = config_changes(saved, preset)
