@@ -541,12 +541,13 @@ NAMED_PRESETS["otd3-field"] = [*NAMED_PRESETS["otd3-plus"], "env.safety_source=s
 NAMED_PRESETS["otd3-field-skip"] = [*NAMED_PRESETS["otd3-field"], "learner.demo_skip_unsafe=true"]
 # otd3-field observing the scan filter's escapes (env.observe_escape), chosen on the dev split: the network
 # alone gains there, and on the test split the filter acts a third less often at the same success
-# (docs/experiments.md). The reported field policy.
+# (docs/experiments.md). The reported field policy until 2026-12-25 (now otd3-field-imitate).
 NAMED_PRESETS["otd3-field-escape"] = [*NAMED_PRESETS["otd3-field"], "env.observe_escape=true"]
 # otd3-field-escape imitating the scan filter's escapes from walkers (learner.imitate_escapes with
 # learner.escape_walker_range=1.5: the label of a row the filter overrode with an escape, a pedestrian
 # within 1.5 m, is the escape; a privileged rule for training labels only), chosen on the dev split by a
 # rule written before its three seeds were read (docs/experiments.md, "Imitating only the escapes from walkers").
+# The reported field policy.
 NAMED_PRESETS["otd3-field-imitate"] = [*NAMED_PRESETS["otd3-field-escape"], "learner.imitate_escapes=true",
                                        "learner.escape_walker_range=1.5"]
 
