@@ -288,9 +288,9 @@ def escape_labels(env, stored: jax.Array, nxt, keep: bool, es=None, walker_range
     wheels = nxt.pipeline_state.wheel_speeds  # (n, 3)
     executed = kinematics.body_twist_to_action(kinematics.forward_kinematics(wheels, env.params), env.params)
     escape = (nxt.info["overridden"] > 0.5) & ~step_collided(nxt) & (jnp.max(jnp.abs(wheels), -1) > 1e-6)
-    if walker_range > 0:
-        d = jnp.linalg.norm(es.peds.pos - es.pose[:, None, :2], axis=-1)  # (n, P)
-        escape = escape & jnp.any(es.peds.mask & (d < walker_range), -1)
+    if walker_range > 0:  # A centre distance below walker_range: the rims' gap below it less the two radii.
+        p = env.params
+        escape = escape & (protocol.ped_gap(es.pose[:, :2], es.peds, p) < walker_range - p.robot_radius - p.ped_radius)
     stored = stored.at[:, a:2 * a].set(jnp.where(escape[:, None], executed, stored[:, a:2 * a]))
     if keep:
         stored = stored.at[:, 2 * a].set(jnp.where(escape, 1.0, stored[:, 2 * a]))
