@@ -289,12 +289,22 @@ def test_escape_labels_replace_the_label_where_the_filter_escaped():
     np.testing.assert_array_equal(near[0], out[0])
     np.testing.assert_array_equal(near[1:], np.asarray(stored)[1:])
     np.testing.assert_array_equal(np.asarray(escape_labels(env, stored, nxt, True, es, 2.5)), out)
+    # learner.escape_source=oracle: the teacher's escapes replace the step's, the collided row 2 included.
+    t_label = jnp.tile(jnp.array([0.0, 0.9, 0.0]), (n, 1))
+    t_escape = jnp.array([False, False, True, True, False, False])
+    taught = np.asarray(escape_labels(env, stored, nxt, keep=True, teacher=(t_label, t_escape)))
+    np.testing.assert_array_equal(taught[[2, 3], 3:6], np.asarray(t_label)[[2, 3]])
+    np.testing.assert_array_equal(taught[:, 6], [0, 0, 1, 1, 0, 0])
+    np.testing.assert_array_equal(taught[[0, 1, 4, 5]], np.asarray(stored)[[0, 1, 4, 5]])
     for bad, word in [(["learner.imitate_escapes=true"], "demo='none'"),
                       ([*COLLECT, "learner.demo_label=update", "learner.imitate_escapes=true"], "demo_label='update'"),
                       ([*COLLECT, "learner.demo_weight=0", "learner.imitate_escapes=true"], "demo_weight=0"),
                       ([*COLLECT, "learner.escape_walker_range=1.5"], "escape_walker_range=1.5"),
                       ([*COLLECT, "learner.imitate_escapes=true", "learner.escape_walker_range=-1"],
-                       "escape_walker_range=-1")]:
+                       "escape_walker_range=-1"),
+                      ([*COLLECT, "learner.escape_source=oracle"], "escape_source='oracle'"),
+                      ([*COLLECT, "learner.imitate_escapes=true", "learner.escape_source=scan"],
+                       "escape_source='scan'")]:
         with pytest.raises(ValueError, match=word):
             parse_overrides(bad)
     from otd3_jax.learner import train as T

@@ -640,6 +640,29 @@ def test_oracle_shield_reads_the_pedestrians_the_scan_does_not_hold(scan_env, sc
     assert bool(over) and not np.allclose(label, ahead)
 
 
+def test_filter_escape_is_the_oracles_escape_of_the_pending_action(real_env):
+    """learner.escape_source=oracle (`NavEnv.filter_escape`): with realistic sensors the twist judged is the
+    pending action the step executes, not the one just chosen; a pending drive at a standing pedestrian 0.8 m ahead
+    that the scans do not hold is an escape for the oracle (a moving twist, its action executable), not for
+    the scan filter; with the drive chosen now and nothing pending, neither escapes."""
+    p = real_env.params
+    es = jax.tree.map(lambda x: x[0], jax.jit(jax.vmap(real_env.reset))(jax.random.split(jax.random.PRNGKey(5), 2))
+                      .pipeline_state)
+    es = es.replace(scene=bare_scene(p), peds=es.peds.replace(mask=jnp.zeros_like(es.peds.mask)))
+    es = rescanned(real_env, es.replace(pose=jnp.array([4.0, 4.0, 0.0], jnp.float32)))
+    walker = es.replace(peds=es.peds.replace(pos=es.peds.pos.at[0].set([4.8, 4.0]), vel=jnp.zeros_like(es.peds.vel),
+                                             mask=jnp.arange(es.peds.mask.shape[0]) < 1))
+    ahead = jnp.array([1.0, 0.0, 0.0], jnp.float32)
+    oracle = jax.jit(functools.partial(real_env.filter_escape, source="oracle"))
+    scan = jax.jit(real_env.filter_escape)
+    assert not bool(oracle(walker, ahead)[1])  # Pending is zero: the step executes the stop, nothing to escape.
+    label, escape = oracle(walker.replace(pending=ahead), jnp.zeros(3))
+    assert bool(escape) and not np.allclose(label, ahead) and np.all(np.abs(np.asarray(label)) <= 1.0 + 1e-6)
+    assert np.abs(np.asarray(kinematics.execute(label, p)[1])).max() > 1e-3  # A moving twist, not the stop.
+    assert not bool(scan(walker.replace(pending=ahead), jnp.zeros(3))[1])
+    assert not bool(oracle(es.replace(pending=ahead), jnp.zeros(3))[1])
+
+
 def test_observed_pending_action_layout_and_refusal():
     """env.observe_pending: the action executed at the next step sits before the goal block (clipped to
     [-1, 1]), the rest of the observation unchanged; refused with ideal sensors, where nothing is pending."""

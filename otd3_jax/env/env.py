@@ -444,6 +444,16 @@ class NavEnv(Env):
         body, _, overridden, _ = self._filter(es, *kinematics.execute(action, self.params), source)
         return jnp.where(overridden, kinematics.body_twist_to_action(body, self.params), action), overridden
 
+    def filter_escape(self, es: EnvState, action: jax.Array, source: str | None = None
+                      ) -> tuple[jax.Array, jax.Array]:
+        """(the action (action_size,) of the twist the filter executes for `action` at this step, and whether
+        it is an escape ()): the filter replaced the twist the step executes (`executed_twist`: the pending
+        action under realistic sensors' latency, as the step's own filter checks) by a moving candidate, not
+        the stop. `source="oracle"` decides with the simulator's pedestrians (`learner.escape_source`: a
+        privileged teacher's escapes as training labels only)."""
+        body, wheels, overridden, _ = self._filter(es, *self.executed_twist(es, action), source)
+        return kinematics.body_twist_to_action(body, self.params), overridden & (jnp.max(jnp.abs(wheels)) > 1e-6)
+
     def _filter(self, es: EnvState, body: jax.Array, wheels: jax.Array, source: str | None = None
                 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
         """`safety_filter` and a fourth flag (): the policy's twist was unsafe, and kept as the best candidate.

@@ -151,6 +151,11 @@ class LearnerConfig:
     # robot's at the step's start (0 = every escape). Reads the simulator's pedestrians: a privileged rule
     # for training labels only, like demo_filter_source=oracle; the network and the filter read the sensors.
     escape_walker_range: float = 0.0
+    # With imitate_escapes: which filter's escapes are the labels. "env": the step's own filter (what was
+    # executed); "oracle": the evasive filter on the simulator's true pedestrians, asked of the same twist
+    # at the same state (whatever the env's source: a privileged teacher for training labels only, like
+    # demo_filter_source=oracle; the network and the filter it runs with read only the sensors).
+    escape_source: str = "env"
     # Not in the paper: CAPS's temporal smoothness term in the actor loss (`losses.temporal_smoothness`),
     # weight on mean ||mu(s) - mu(s')||^2 (0 = off). A TD3 algo.
     smooth_weight: float = 0.0
@@ -413,6 +418,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("learner.escape_walker_range", L.escape_walker_range >= 0, ">= 0", L.escape_walker_range)
     _check("learner.escape_walker_range", L.escape_walker_range == 0 or L.imitate_escapes,
            "0 unless learner.imitate_escapes is true (nothing else reads it)", L.escape_walker_range)
+    _check("learner.escape_source", L.escape_source in ("env", "oracle"), "'env' or 'oracle'", L.escape_source)
+    _check("learner.escape_source", L.escape_source == "env" or L.imitate_escapes,
+           "'env' unless learner.imitate_escapes is true (nothing else reads it)", L.escape_source)
     _check("learner.prior_mix", 0.0 < L.prior_mix < 1.0, "in (0, 1)", L.prior_mix)
     _check("curriculum.first_fraction", 0.0 <= cfg.curriculum.first_fraction <= 1.0, "in [0, 1]",
            cfg.curriculum.first_fraction)

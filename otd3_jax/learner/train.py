@@ -276,18 +276,25 @@ def her_fields(env, fns: GoalFns | None, obs: jax.Array, nxt, next_obs: jax.Arra
     return final, start, succeeded, collided
 
 
-def escape_labels(env, stored: jax.Array, nxt, keep: bool, es=None, walker_range: float = 0.0) -> jax.Array:
+def escape_labels(env, stored: jax.Array, nxt, keep: bool, es=None, walker_range: float = 0.0,
+                  teacher: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
     """`stored` (n, store_dim) [action | label (| keep)] with the label of each copy whose step the filter
     overrode with a moving twist (an escape, not the stop) and that did not collide replaced by the
     action of the twist executed, and kept (`learner.imitate_escapes`). The executed twist is read back
     from the wheel speeds the step applied (`EnvState.wheel_speeds`; a collision respawns them, so
     those rows keep their label). With `walker_range` > 0 only the copies whose state before the step,
     `es` (batched EnvState), has a pedestrian's centre within walker_range of the robot's
-    (`learner.escape_walker_range`: escapes from walkers, not from geometry alone)."""
+    (`learner.escape_walker_range`: escapes from walkers, not from geometry alone). A `teacher`, (escape
+    actions (n, action_size), is-escape (n,)) from `NavEnv.filter_escape` with another filter
+    (`learner.escape_source=oracle`), gives the escapes instead of the step's filter; a row that collided
+    keeps its teacher's label (it is known before the step)."""
     a = env.action_size
-    wheels = nxt.pipeline_state.wheel_speeds  # (n, 3)
-    executed = kinematics.body_twist_to_action(kinematics.forward_kinematics(wheels, env.params), env.params)
-    escape = (nxt.info["overridden"] > 0.5) & ~step_collided(nxt) & (jnp.max(jnp.abs(wheels), -1) > 1e-6)
+    if teacher is None:
+        wheels = nxt.pipeline_state.wheel_speeds  # (n, 3)
+        executed = kinematics.body_twist_to_action(kinematics.forward_kinematics(wheels, env.params), env.params)
+        escape = (nxt.info["overridden"] > 0.5) & ~step_collided(nxt) & (jnp.max(jnp.abs(wheels), -1) > 1e-6)
+    else:
+        executed, escape = teacher
     if walker_range > 0:  # A centre distance below walker_range: the rims' gap below it less the two radii.
         p = env.params
         escape = escape & (protocol.ped_gap(es.pose[:, :2], es.peds, p) < walker_range - p.robot_radius - p.ped_radius)
@@ -341,8 +348,12 @@ def make_chunk(cfg: TrainConfig, env, agent: Agent, stages: tuple, fns: GoalFns 
                 stored = stored.at[:, 2 * a].set(1.0 - over.astype(stored.dtype))
         nxt = otd3_jax.env.step_batch(env)(ts.env_state, action)
         if cfg.learner.imitate_escapes:
+            teacher = None
+            if cfg.learner.escape_source == "oracle":  # Decided on the state before the step, as the step's filter.
+                teacher = jax.vmap(functools.partial(env.filter_escape, source="oracle"))(
+                    ts.env_state.pipeline_state, action)
             stored = escape_labels(env, stored, nxt, cfg.learner.demo_skip_unsafe, ts.env_state.pipeline_state,
-                                   cfg.learner.escape_walker_range)
+                                   cfg.learner.escape_walker_range, teacher)
         next_obs = nxt.info.get("last_obs", nxt.obs)
         trunc = nxt.info.get("truncation", jnp.zeros_like(nxt.done))
         done = nxt.done > 0.5
