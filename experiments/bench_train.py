@@ -207,7 +207,7 @@ def _update_parts(cfg, tr, ts, sample, repeats: int, iters: int = 20) -> dict[st
 
     env, lc = tr.env, cfg.learner
     pc = td3.make_pieces(cfg, env)
-    batch = td3.split_stored(jax.jit(sample)(ts.buffer, jax.random.PRNGKey(3)), env.action_size, pc.collect, pc.keep)
+    batch = td3.split_stored(jax.jit(sample)(ts.buffer, jax.random.PRNGKey(3)), env.action_size, pc.collect, pc.keep, pc.weighted)
     p, tgt, key = ts.params, ts.target, jax.random.PRNGKey(5)
     ms = lambda body, x: _best_of(_looped(body, x, iters), repeats) / iters * 1e3  # noqa: E731
     c_grad = lambda x: jax.value_and_grad(pc.critic_loss, has_aux=True)(x[0], tgt["actor"], tgt["critic"], x[1], key)

@@ -226,6 +226,17 @@ def test_labels_the_filter_would_override_get_no_imitation_term():
     keep = jnp.arange(8) % 2 == 0
     sq = jnp.sum((actor.apply(pa, o) - labels) ** 2, -1)
     assert loss(keep) == pytest.approx(none + float(jnp.sum(jnp.where(keep, sq, 0.0))) / 8, rel=1e-5)
+    # learner.escape_weight: batch["demo_scale"] weights each row's term (0 drops it, 1 is the plain term).
+    scale = jnp.where(keep, 4.0, 1.0).at[7].set(0.0)
+    scaled = float(actor_loss(pa, pc, {**batch, "demo_scale": scale}, 1.0)[0])
+    assert scaled == pytest.approx(none + float(jnp.sum(sq * scale)) / 8, rel=1e-5)
+    assert float(actor_loss(pa, pc, {**batch, "demo_scale": jnp.ones(8)}, 1.0)[0]) == pytest.approx(plain, rel=1e-6)
+    from otd3_jax.learner.td3 import split_stored
+    stored = jnp.concatenate([o[:, :A], labels, scale[:, None]], -1)
+    split = split_stored({"action": stored}, A, collect=True, keep=True, weighted=True)
+    np.testing.assert_array_equal(split["demo_scale"], scale)
+    assert "demo_keep" not in split
+    np.testing.assert_array_equal(split_stored({"action": stored}, A, True, True)["demo_keep"], scale > 0.5)
 
 
 @pytest.mark.slow  # A training program of its own (scan filter, collected DWA labels).
@@ -296,6 +307,10 @@ def test_escape_labels_replace_the_label_where_the_filter_escaped():
     np.testing.assert_array_equal(taught[[2, 3], 3:6], np.asarray(t_label)[[2, 3]])
     np.testing.assert_array_equal(taught[:, 6], [0, 0, 1, 1, 0, 0])
     np.testing.assert_array_equal(taught[[0, 1, 4, 5]], np.asarray(stored)[[0, 1, 4, 5]])
+    # learner.escape_weight: the escape rows' column is the weight, the others' stays.
+    heavy = np.asarray(escape_labels(env, stored.at[:, 6].set(1.0), nxt, keep=True, weight=4.0))
+    np.testing.assert_array_equal(heavy[:, 6], [4, 1, 1, 1, 4, 1])
+    np.testing.assert_array_equal(heavy[:, :6], out[:, :6])
     for bad, word in [(["learner.imitate_escapes=true"], "demo='none'"),
                       ([*COLLECT, "learner.demo_label=update", "learner.imitate_escapes=true"], "demo_label='update'"),
                       ([*COLLECT, "learner.demo_weight=0", "learner.imitate_escapes=true"], "demo_weight=0"),
@@ -304,7 +319,9 @@ def test_escape_labels_replace_the_label_where_the_filter_escaped():
                        "escape_walker_range=-1"),
                       ([*COLLECT, "learner.escape_source=oracle"], "escape_source='oracle'"),
                       ([*COLLECT, "learner.imitate_escapes=true", "learner.escape_source=scan"],
-                       "escape_source='scan'")]:
+                       "escape_source='scan'"),
+                      ([*COLLECT, "learner.escape_weight=4"], "escape_weight=4"),
+                      ([*COLLECT, "learner.imitate_escapes=true", "learner.escape_weight=0"], "escape_weight=0")]:
         with pytest.raises(ValueError, match=word):
             parse_overrides(bad)
     from otd3_jax.learner import train as T

@@ -156,6 +156,10 @@ class LearnerConfig:
     # at the same state (whatever the env's source: a privileged teacher for training labels only, like
     # demo_filter_source=oracle; the network and the filter it runs with read only the sensors).
     escape_source: str = "env"
+    # With imitate_escapes: the weight of an escape row's imitation term against a demonstrator row's 1 (a
+    # stronger pull towards the evasion; the mean over the batch keeps demo_weight's share otherwise).
+    # With demo_skip_unsafe the skipped rows' weight stays 0.
+    escape_weight: float = 1.0
     # Not in the paper: CAPS's temporal smoothness term in the actor loss (`losses.temporal_smoothness`),
     # weight on mean ||mu(s) - mu(s')||^2 (0 = off). A TD3 algo.
     smooth_weight: float = 0.0
@@ -421,6 +425,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("learner.escape_source", L.escape_source in ("env", "oracle"), "'env' or 'oracle'", L.escape_source)
     _check("learner.escape_source", L.escape_source == "env" or L.imitate_escapes,
            "'env' unless learner.imitate_escapes is true (nothing else reads it)", L.escape_source)
+    _check("learner.escape_weight", L.escape_weight > 0, "> 0", L.escape_weight)
+    _check("learner.escape_weight", L.escape_weight == 1.0 or L.imitate_escapes,
+           "1 unless learner.imitate_escapes is true (nothing else reads it)", L.escape_weight)
     _check("learner.prior_mix", 0.0 < L.prior_mix < 1.0, "in (0, 1)", L.prior_mix)
     _check("curriculum.first_fraction", 0.0 <= cfg.curriculum.first_fraction <= 1.0, "in [0, 1]",
            cfg.curriculum.first_fraction)

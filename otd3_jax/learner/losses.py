@@ -27,18 +27,21 @@ def td3_target(reward, terminal, next_obs, key, target_actor: Callable, target_c
     return reward + discount * (1.0 - terminal.astype(jnp.float32)) * jnp.minimum(q1, q2)
 
 
-def demo_actor_loss(q: jax.Array, action: jax.Array, demo_action: jax.Array, weight, where=None) -> jax.Array:
+def demo_actor_loss(q: jax.Array, action: jax.Array, demo_action: jax.Array, weight, where=None,
+                    scale=None) -> jax.Array:
     """TD3+BC's actor loss (Fujimoto & Gu 2021) with a demonstrator in place of a dataset's actions:
     -mean Q / mean |Q| + weight * mean ||mu(s) - demo(s)||^2, with q (B,), actions (B, A). Dividing by
     mean |Q| (not differentiated) makes `weight` a share of the loss whatever the scale of returns;
     weight 0 is TD3's loss, rescaled (the same direction for Adam). demo_action (K, A) with K <= B
     labels the first K rows only (the batch is a uniform sample, so its first K rows are one too).
     `where` (K,) bool, if given, keeps the imitation term only on those rows (the Q-filter,
-    `make_td3_losses`)."""
+    `make_td3_losses`); `scale` (K,), if given, weights each row's imitation term (escape_weight)."""
     lam = 1.0 / (jax.lax.stop_gradient(jnp.mean(jnp.abs(q))) + 1e-6)
     sq = jnp.sum((action[: demo_action.shape[0]] - demo_action) ** 2, -1)
     if where is not None:
         sq = jnp.where(where, sq, 0.0)
+    if scale is not None:
+        sq = sq * scale
     return -lam * jnp.mean(q) + weight * jnp.mean(sq)
 
 
@@ -84,7 +87,8 @@ def make_td3_losses(actor, critic, discount: float, policy_noise: float, noise_c
       on rows where Q_1(s, demo(s)) > Q_1(s, mu(s)) (Nair et al. 2018's Q-filter), on the first
       `demo_rows` rows of the batch (0: all; a costly demonstrator labels fewer), its labels
       batch["demo"] (B, A) where the batch has them (stored at collection), and only on rows whose
-      batch["demo_keep"] (B,) bool holds where the batch has it (learner.demo_skip_unsafe); plus smooth_weight *
+      batch["demo_keep"] (B,) bool holds where the batch has it (learner.demo_skip_unsafe), each weighted by
+      batch["demo_scale"] (B,) where the batch has it (learner.escape_weight); plus smooth_weight *
       `temporal_smoothness` when smooth_weight > 0.
     """
 
@@ -114,7 +118,8 @@ def make_td3_losses(actor, critic, discount: float, policy_noise: float, noise_c
             if "demo_keep" in batch:  # Labels the safety filter would keep.
                 kept = batch["demo_keep"][rows]
                 better = kept if better is None else better & kept
-            loss = demo_actor_loss(q1, a, d, demo_weight, better)
+            scale = batch["demo_scale"][rows] if "demo_scale" in batch else None
+            loss = demo_actor_loss(q1, a, d, demo_weight, better, scale)
         if smooth_weight:  # CAPS's temporal term: the action one stored step later.
             a_next = actor.apply(actor_params, batch.get("step_next_obs", batch["next_obs"]))
             loss = loss + smooth_weight * temporal_smoothness(a, a_next)

@@ -38,7 +38,8 @@ class Pieces(NamedTuple):
     c_tx: optax.GradientTransformation
     demo: Callable | None  # The demonstrator, obs (..., D) -> (..., A), or None.
     collect: bool  # demo_label=collect: the buffer stores [action | demo(obs) (| keep flag)].
-    keep: bool  # demo_skip_unsafe: the stored keep flag column.
+    keep: bool  # demo_skip_unsafe or escape_weight != 1: the stored keep flag (or weight) column.
+    weighted: bool = False  # escape_weight != 1: that column is the label's weight, not a flag.
 
 
 def make_pieces(cfg: TrainConfig, env) -> Pieces:
@@ -54,21 +55,25 @@ def make_pieces(cfg: TrainConfig, env) -> Pieces:
     # demo_label=collect: the buffer stores [action | demo(obs)] (2 A) and each batch is split back;
     # with demo_skip_unsafe a last column says whether the filter keeps the label (set by the loop).
     collect = demo is not None and lc.demo_label == "collect"
-    keep = collect and lc.demo_skip_unsafe
+    weighted = collect and lc.escape_weight != 1.0
+    keep = collect and (lc.demo_skip_unsafe or weighted)
     critic_loss, actor_loss = losses.make_td3_losses(actor, critic, lc.discount, lc.policy_noise, lc.noise_clip,
                                                      demo, lc.smooth_weight, lc.demo_filter, lc.demo_rows)
     a_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.actor_lr))
     c_tx = optax.chain(optax.clip_by_global_norm(lc.max_grad_norm), optax.adam(lc.critic_lr))
-    return Pieces(actor, critic, critic_loss, actor_loss, a_tx, c_tx, demo, collect, keep)
+    return Pieces(actor, critic, critic_loss, actor_loss, a_tx, c_tx, demo, collect, keep, weighted)
 
 
-def split_stored(batch: dict, act_dim: int, collect: bool, keep: bool) -> dict:
-    """A sampled batch with its stored [action | demo | keep] columns split back (demo_label=collect)."""
+def split_stored(batch: dict, act_dim: int, collect: bool, keep: bool, weighted: bool = False) -> dict:
+    """A sampled batch with its stored [action | demo | keep] columns split back (demo_label=collect):
+    the keep column as a flag (`demo_keep`), or with `weighted` as the label's weight (`demo_scale`)."""
     if not collect:
         return batch
     stored = batch["action"]
     batch = dict(batch, action=stored[:, :act_dim], demo=stored[:, act_dim:2 * act_dim])
-    if keep:
+    if weighted:
+        batch["demo_scale"] = stored[:, 2 * act_dim]
+    elif keep:
         batch["demo_keep"] = stored[:, 2 * act_dim] > 0.5
     return batch
 
@@ -77,7 +82,7 @@ def make_agent(cfg: TrainConfig, env) -> Agent:
     """TD3 for `cfg` on `env` (brax `Env`; the prior and the demonstrator need ours with the path hint)."""
     lc = cfg.learner
     obs_dim, act_dim = env.observation_size, env.action_size
-    actor, critic, critic_loss, actor_loss, a_tx, c_tx, demo, collect, keep = make_pieces(cfg, env)
+    actor, critic, critic_loss, actor_loss, a_tx, c_tx, demo, collect, keep, weighted = make_pieces(cfg, env)
 
     def init(key):
         dummy_o, dummy_a = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
@@ -109,7 +114,7 @@ def make_agent(cfg: TrainConfig, env) -> Agent:
         counter's own test, and stays one branch when seeds are vmapped (the counter's would run the
         actor update at every critic update and discard half of them)."""
         k_b, k_n = jax.random.split(key)
-        batch = split_stored(sample(k_b), act_dim, collect, keep)
+        batch = split_stored(sample(k_b), act_dim, collect, keep, weighted)
         (c_loss, aux), g = jax.value_and_grad(critic_loss, has_aux=True)(
             ts.params["critic"], ts.target["actor"], ts.target["critic"], batch, k_n)
         upd, c_opt = c_tx.update(g, ts.opt["critic"], ts.params["critic"])

@@ -277,7 +277,7 @@ def her_fields(env, fns: GoalFns | None, obs: jax.Array, nxt, next_obs: jax.Arra
 
 
 def escape_labels(env, stored: jax.Array, nxt, keep: bool, es=None, walker_range: float = 0.0,
-                  teacher: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
+                  teacher: tuple[jax.Array, jax.Array] | None = None, weight: float = 1.0) -> jax.Array:
     """`stored` (n, store_dim) [action | label (| keep)] with the label of each copy whose step the filter
     overrode with a moving twist (an escape, not the stop) and that did not collide replaced by the
     action of the twist executed, and kept (`learner.imitate_escapes`). The executed twist is read back
@@ -287,7 +287,8 @@ def escape_labels(env, stored: jax.Array, nxt, keep: bool, es=None, walker_range
     (`learner.escape_walker_range`: escapes from walkers, not from geometry alone). A `teacher`, (escape
     actions (n, action_size), is-escape (n,)) from `NavEnv.filter_escape` with another filter
     (`learner.escape_source=oracle`), gives the escapes instead of the step's filter; a row that collided
-    keeps its teacher's label (it is known before the step)."""
+    keeps its teacher's label (it is known before the step). With `keep` the escape rows' keep column is
+    set to `weight` (1: kept; `learner.escape_weight`: the column is the label's weight)."""
     a = env.action_size
     if teacher is None:
         wheels = nxt.pipeline_state.wheel_speeds  # (n, 3)
@@ -300,7 +301,7 @@ def escape_labels(env, stored: jax.Array, nxt, keep: bool, es=None, walker_range
         escape = escape & (protocol.ped_gap(es.pose[:, :2], es.peds, p) < walker_range - p.robot_radius - p.ped_radius)
     stored = stored.at[:, a:2 * a].set(jnp.where(escape[:, None], executed, stored[:, a:2 * a]))
     if keep:
-        stored = stored.at[:, 2 * a].set(jnp.where(escape, 1.0, stored[:, 2 * a]))
+        stored = stored.at[:, 2 * a].set(jnp.where(escape, weight, stored[:, 2 * a]))
     return stored
 
 
@@ -352,8 +353,10 @@ def make_chunk(cfg: TrainConfig, env, agent: Agent, stages: tuple, fns: GoalFns 
             if cfg.learner.escape_source == "oracle":  # Decided on the state before the step, as the step's filter.
                 teacher = jax.vmap(functools.partial(env.filter_escape, source="oracle"))(
                     ts.env_state.pipeline_state, action)
-            stored = escape_labels(env, stored, nxt, cfg.learner.demo_skip_unsafe, ts.env_state.pipeline_state,
-                                   cfg.learner.escape_walker_range, teacher)
+            weighted = cfg.learner.escape_weight != 1.0
+            stored = escape_labels(env, stored, nxt, cfg.learner.demo_skip_unsafe or weighted,
+                                   ts.env_state.pipeline_state, cfg.learner.escape_walker_range, teacher,
+                                   cfg.learner.escape_weight)
         next_obs = nxt.info.get("last_obs", nxt.obs)
         trunc = nxt.info.get("truncation", jnp.zeros_like(nxt.done))
         done = nxt.done > 0.5
