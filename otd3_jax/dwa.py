@@ -56,6 +56,9 @@ class DWAParams:
     clearance: float = 0.4  # Weight of the clipped clearance.
     speed: float = 0.3  # Weight of |v| / v_max.
     clearance_cap: float = 1.0  # m: clearance beyond this earns no more.
+    # Plan from where the pending action (the observation's block, env.observe_pending) takes the robot in
+    # one control period: under realistic sensors' latency the chosen action starts executing there.
+    from_pending: bool = False
 
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.margin < 0 or self.clearance_cap <= 0:
@@ -111,17 +114,29 @@ def make_dwa(env, dwa: DWAParams | None = None) -> Callable:
     layout = env.layout
     grid = jnp.asarray(grid_actions())
     need = p.robot_radius + dwa.margin
+    if dwa.from_pending and not layout.pending_size:
+        raise ValueError("DWAParams(from_pending=True) reads the pending action from the observation: it needs "
+                         "env.observe_pending=true (got an observation without the pending block)")
 
     def one(obs: jax.Array) -> jax.Array:
         # CANDIDATES: the grid, a translation straight at the target at every speed, executed as the wheels would.
         aim = target_bearing(obs, layout)
-        at_target = jnp.asarray(SPEEDS, jnp.float32)[:, None] * jnp.concatenate([aim, jnp.zeros(1)])[None]
+        start = None
+        if dwa.from_pending:  # The pose the pending action reaches, in the frame of the observation.
+            start = kinematics.integrate(jnp.zeros(3), kinematics.execute(obs[layout.pending], p)[0], p.dt)
+        # The straight-at-target candidates in the body frame they start in.
+        aim_body = aim
+        if start is not None:
+            c, s = jnp.cos(start[2]), jnp.sin(start[2])
+            aim_body = jnp.stack([c * aim[0] + s * aim[1], -s * aim[0] + c * aim[1]])
+        at_target = jnp.asarray(SPEEDS, jnp.float32)[:, None] * jnp.concatenate([aim_body, jnp.zeros(1)])[None]
         actions = jnp.concatenate([grid, at_target])  # (C, 3)
         body, _ = kinematics.execute(actions, p)
 
-        # SIMULATE: exact arcs from the current pose (the robot frame's origin) over the horizon.
+        # SIMULATE: exact arcs from the current pose (the robot frame's origin), or from where the pending
+        # action takes it, over the horizon.
         twist = body.T  # (3, C)
-        pose = jnp.zeros_like(twist)
+        pose = jnp.zeros_like(twist) if start is None else jnp.broadcast_to(start[:, None], twist.shape)
         xs, ys = [], []
         for _ in range(dwa.horizon):
             pose = kinematics.integrate(pose, twist, p.dt)
@@ -136,6 +151,8 @@ def make_dwa(env, dwa: DWAParams | None = None) -> Callable:
 
         # SCORE: heading to the target, clearance, speed; inadmissible candidates only as an escape.
         disp = jnp.stack([px[-1], py[-1]], -1)
+        if start is not None:  # The displacement of the candidate itself.
+            disp = disp - start[:2]
         dist = jnp.linalg.norm(disp, axis=-1)
         cos_b = jnp.where(dist > 1e-6, disp @ aim / jnp.maximum(dist, 1e-6), -1.0)
         speed = jnp.linalg.norm(body[:, :2], axis=-1) / p.v_max

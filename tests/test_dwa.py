@@ -56,6 +56,27 @@ def test_an_obstacle_in_the_way_is_not_driven_into():
         assert d.min() >= p.robot_radius + dwa.margin - 1e-5
 
 
+def test_from_pending_plans_from_where_the_pending_action_takes_the_robot():
+    """DWAParams(from_pending=True) (learner.demo_from_pending): with nothing pending the label is plain
+    DWA's; with a pending full-speed turn the robot will face theta = omega_max dt further left, so the
+    straight-at-the-goal translation is the goal's bearing less theta in that frame. Refused without the
+    observed pending block."""
+    env = E.make(EMPTY, share_with=(), num_beams=72, obs_bins=24, sensors="realistic", observe_pending=True)
+    p, far = env.params, np.full(24, env.params.max_range)
+    plain, ahead = make_dwa(env), make_dwa(env, DWAParams(from_pending=True))
+    obs = _obs(env, far, 0.0)
+    np.testing.assert_array_equal(np.asarray(ahead(None, obs[None])), np.asarray(plain(None, obs[None])))
+    turn = jnp.array([0.0, 0.0, 1.0], jnp.float32)
+    theta = float(kinematics.execute(turn, p)[0][2]) * p.dt
+    assert theta > 0.1
+    a = np.asarray(ahead(None, obs.at[env.layout.pending].set(turn)[None]))[0]
+    np.testing.assert_allclose(a, [np.cos(theta), -np.sin(theta), 0.0], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(plain(None, obs.at[env.layout.pending].set(turn)[None]))[0],
+                               [1.0, 0.0, 0.0], atol=1e-6)
+    with pytest.raises(ValueError, match="observe_pending"):
+        make_dwa(E.make(EMPTY, share_with=(), num_beams=72, obs_bins=24), DWAParams(from_pending=True))
+
+
 @pytest.mark.slow  # Default-suite budget (issue 17): a batched env of its own; -m slow runs it.
 def test_batched_jitted_actions_are_in_the_action_box():
     env = E.make("eval-2", share_with=(), num_beams=36, obs_bins=12)

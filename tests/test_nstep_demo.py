@@ -321,6 +321,7 @@ def test_escape_labels_replace_the_label_where_the_filter_escaped():
                       ([*COLLECT, "learner.imitate_escapes=true", "learner.escape_source=scan"],
                        "escape_source='scan'"),
                       ([*COLLECT, "learner.escape_weight=4"], "escape_weight=4"),
+                      ([*COLLECT, "learner.demo_from_pending=true"], "observe_pending=False"),
                       ([*COLLECT, "learner.imitate_escapes=true", "learner.escape_weight=0"], "escape_weight=0")]:
         with pytest.raises(ValueError, match=word):
             parse_overrides(bad)

@@ -160,6 +160,10 @@ class LearnerConfig:
     # stronger pull towards the evasion; the mean over the batch keeps demo_weight's share otherwise).
     # With demo_skip_unsafe the skipped rows' weight stays 0.
     escape_weight: float = 1.0
+    # With demo=dwa: DWA plans from where the pending action takes the robot in one control period (read
+    # from the observation: needs env.observe_pending=true), so under realistic sensors' latency its label
+    # is an action for the pose it will start executing from (`otd3_jax.dwa.DWAParams.from_pending`).
+    demo_from_pending: bool = False
     # Not in the paper: CAPS's temporal smoothness term in the actor loss (`losses.temporal_smoothness`),
     # weight on mean ||mu(s) - mu(s')||^2 (0 = off). A TD3 algo.
     smooth_weight: float = 0.0
@@ -428,6 +432,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check("learner.escape_weight", L.escape_weight > 0, "> 0", L.escape_weight)
     _check("learner.escape_weight", L.escape_weight == 1.0 or L.imitate_escapes,
            "1 unless learner.imitate_escapes is true (nothing else reads it)", L.escape_weight)
+    _check("learner.demo_from_pending", not L.demo_from_pending or (L.demo == "dwa" and cfg.env.observe_pending),
+           f"false unless learner.demo='dwa' and env.observe_pending=true (got demo={L.demo!r}, "
+           f"env.observe_pending={cfg.env.observe_pending})", L.demo_from_pending)
     _check("learner.prior_mix", 0.0 < L.prior_mix < 1.0, "in (0, 1)", L.prior_mix)
     _check("curriculum.first_fraction", 0.0 <= cfg.curriculum.first_fraction <= 1.0, "in [0, 1]",
            cfg.curriculum.first_fraction)

@@ -70,17 +70,18 @@ def hint_follower(env, option: str) -> Callable[[jax.Array], jax.Array]:
     return functools.partial(observation.hint_action, layout=env.layout)
 
 
-def demonstrator(name: str, env) -> Callable[[jax.Array], jax.Array] | None:
+def demonstrator(name: str, env, from_pending: bool = False) -> Callable[[jax.Array], jax.Array] | None:
     """The actor loss's demonstrator for `learner.demo=name`, obs (..., D) -> (..., A), or None for "none":
     "hint" the hint follower, "dwa" the DWA local planner (`otd3_jax.dwa`: it steers by the lidar,
-    towards the hint's waypoint when the observation has one, else the goal)."""
+    towards the hint's waypoint when the observation has one, else the goal; with `from_pending` from
+    where the observed pending action takes the robot, `learner.demo_from_pending`)."""
     if name == "none":
         return None
     if name == "hint":
         return hint_follower(env, f"learner.demo={name!r}")
     if not hasattr(env, "layout"):
         raise ValueError(f"learner.demo={name!r} needs our env (its observation layout)")
-    return functools.partial(dwa.make_dwa(env), None)
+    return functools.partial(dwa.make_dwa(env, dwa.DWAParams(from_pending=from_pending)), None)
 
 
 # tanh(2) = 0.96: an actor with a logit prior starts at 96 % of the prior's action along each axis.

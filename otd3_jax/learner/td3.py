@@ -51,7 +51,7 @@ def make_pieces(cfg: TrainConfig, env) -> Pieces:
         env, f"learner.action_prior={lc.action_prior!r}")
     mix = lc.prior_mix if lc.action_prior == "hint-mix" else 0.0
     actor, critic = networks.Actor(hidden, act_dim, view, prior, mix), networks.TwinCritic(hidden, view)
-    demo = networks.demonstrator(lc.demo, env)
+    demo = networks.demonstrator(lc.demo, env, lc.demo_from_pending)
     # demo_label=collect: the buffer stores [action | demo(obs)] (2 A) and each batch is split back;
     # with demo_skip_unsafe a last column says whether the filter keeps the label (set by the loop).
     collect = demo is not None and lc.demo_label == "collect"
