@@ -52,7 +52,8 @@ def test_pretrained_otd3_plus_is_its_preset():
     from otd3_jax.learner.config import parse_overrides
     from otd3_jax.learner.run import config_changes, policy_config
 
-    for name in ("otd3-plus", "otd3-field", "otd3-field-skip", "otd3-field-escape", "otd3-field-imitate"):
+    for name in ("otd3-plus", "otd3-field", "otd3-field-skip", "otd3-field-escape", "otd3-field-imitate",
+                 "otd3-field-pending"):
         saved = policy_config(os.path.join(ROOT, name))
         preset = parse_overrides([f"preset={name}", "num_seeds=3"])
         changes = config_changes(saved, preset)

@@ -572,6 +572,11 @@ NAMED_PRESETS["otd3-field-escape"] = [*NAMED_PRESETS["otd3-field"], "env.observe
 # The reported field policy.
 NAMED_PRESETS["otd3-field-imitate"] = [*NAMED_PRESETS["otd3-field-escape"], "learner.imitate_escapes=true",
                                        "learner.escape_walker_range=1.5"]
+# otd3-field-imitate observing the pending action, with DWA's labels planned from where it takes the robot
+# (learner.demo_from_pending). Its three seeds passed a dev rule for the stack (docs/experiments.md, "DWA
+# planning from the pending action"); the test split has not been read for it yet.
+NAMED_PRESETS["otd3-field-pending"] = [*NAMED_PRESETS["otd3-field-imitate"], "env.observe_pending=true",
+                                       "learner.demo_from_pending=true"]
 
 
 def parse_overrides(overrides: list[str]) -> TrainConfig:

@@ -1,0 +1,106 @@
+algo: otd3
+scenario: procgen+procgen-fast+train-crowded+train-rooms
+eval_scenario: procgen-dev
+seed: 0
+num_seeds: 3
+num_envs: 256
+total_steps: 1024000
+buffer_size: 262144
+learning_starts: 10000
+chunk_steps: 50
+eval_every: 10
+eval_envs: 64
+eval_targets: 2
+eval_steps: 0
+checkpoint_every: 10
+checkpoint_buffer: false
+keep_checkpoints: 3
+run_dir: /work/runs/dfp3
+resume: ''
+progress: false
+env:
+  num_beams: 360
+  obs_bins: 40
+  lidar_history: 2
+  max_range: 3.5
+  lidar_noise_std: 0.0
+  action_mode: omni
+  dt: 0.25
+  substeps: 5
+  episode_time: 60.0
+  safety_filter: true
+  safety_margin: 0.05
+  safety_fallback: evade
+  safety_horizon: 4
+  filter_off_share: 0.0
+  safety_source: scan
+  scan_motion: both
+  sensors: realistic
+  sensor_randomize: true
+  scan_despike: true
+  scan_centroid_deadband: true
+  scan_occluded_segments: true
+  observe_pending: true
+  observe_escape: true
+  escape_after_pending: false
+  path_hint: true
+  path_grid: 32
+  path_clearance: 0.4
+  reward:
+    near_threshold: 0.4
+learner:
+  hidden:
+  - 256
+  - 256
+  batch_size: 1024
+  discount: 0.99
+  actor_lr: 0.003
+  critic_lr: 0.003
+  tau: 0.003
+  policy_noise: 0.2
+  noise_clip: 0.5
+  policy_delay: 2
+  expl_noise: 0.1
+  max_grad_norm: 10.0
+  reward_scale: 0.01
+  updates_per_step: 2
+  egocentric: false
+  action_prior: none
+  prior_mix: 0.35
+  n_step: 5
+  demo: dwa
+  demo_weight: 0.5
+  demo_decay: 0.0
+  demo_filter: false
+  demo_rows: 0
+  demo_label: collect
+  demo_shield: false
+  demo_skip_unsafe: false
+  demo_filter_source: env
+  imitate_escapes: true
+  escape_walker_range: 1.5
+  escape_source: env
+  escape_weight: 1.0
+  demo_from_pending: true
+  smooth_weight: 0.0
+  override_reward: -2500.0
+  dqn_lr: 0.0003
+  dqn_levels: 3
+  eps_start: 1.0
+  eps_end: 0.05
+  eps_decay_steps: 200000
+  target_update_every: 0
+her:
+  strategy: none
+  k: 1
+  ratio: null
+curriculum:
+  enabled: false
+  first: train-static
+  first_fraction: 0.4166666666666667
+  first_episodes: null
+distributed:
+  coordinator: ''
+  num_processes: 1
+  process_id: 0
+  auto: false
