@@ -353,10 +353,9 @@ def make_chunk(cfg: TrainConfig, env, agent: Agent, stages: tuple, fns: GoalFns 
             if cfg.learner.escape_source == "oracle":  # Decided on the state before the step, as the step's filter.
                 teacher = jax.vmap(functools.partial(env.filter_escape, source="oracle"))(
                     ts.env_state.pipeline_state, action)
-            weighted = cfg.learner.escape_weight != 1.0
-            stored = escape_labels(env, stored, nxt, cfg.learner.demo_skip_unsafe or weighted,
-                                   ts.env_state.pipeline_state, cfg.learner.escape_walker_range, teacher,
-                                   cfg.learner.escape_weight)
+            keep = agent.store_dim > 2 * env.action_size  # The agent stores a keep (or weight) column.
+            stored = escape_labels(env, stored, nxt, keep, ts.env_state.pipeline_state,
+                                   cfg.learner.escape_walker_range, teacher, cfg.learner.escape_weight)
         next_obs = nxt.info.get("last_obs", nxt.obs)
         trunc = nxt.info.get("truncation", jnp.zeros_like(nxt.done))
         done = nxt.done > 0.5
