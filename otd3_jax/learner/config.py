@@ -569,12 +569,12 @@ NAMED_PRESETS["otd3-field-escape"] = [*NAMED_PRESETS["otd3-field"], "env.observe
 # learner.escape_walker_range=1.5: the label of a row the filter overrode with an escape, a pedestrian
 # within 1.5 m, is the escape; a privileged rule for training labels only), chosen on the dev split by a
 # rule written before its three seeds were read (docs/experiments.md, "Imitating only the escapes from walkers").
-# The reported field policy.
+# The reported field policy until 2026-12-25 (now otd3-field-pending).
 NAMED_PRESETS["otd3-field-imitate"] = [*NAMED_PRESETS["otd3-field-escape"], "learner.imitate_escapes=true",
                                        "learner.escape_walker_range=1.5"]
 # otd3-field-imitate observing the pending action, with DWA's labels planned from where it takes the robot
 # (learner.demo_from_pending). Its three seeds passed a dev rule for the stack (docs/experiments.md, "DWA
-# planning from the pending action"); the test split has not been read for it yet.
+# planning from the pending action"), and the test split was read once for it. The reported field policy.
 NAMED_PRESETS["otd3-field-pending"] = [*NAMED_PRESETS["otd3-field-imitate"], "env.observe_pending=true",
                                        "learner.demo_from_pending=true"]
 
